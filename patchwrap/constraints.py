@@ -1,0 +1,84 @@
+"""What a depth model accepts: sizes, focal, camera input. Read by the planner and the pre/post-processing."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+__all__ = ["InputConstraints"]
+
+
+class InputConstraints(BaseModel):
+    """Input rules of one depth model; validated once, then trusted by the core.
+
+    - ``stride``: input sides must be multiples of it.
+    - ``render_focal``: the focal (px) the network must see, for models whose metric scale belongs
+      to their training camera; None = any f'.
+    - ``canonical_focal``: the network's output is depth in a canonical camera of that focal; the core
+      rescales it by f_effective / canonical_focal exactly once. It does not constrain f'.
+    - ``aspect_range``: (min, max) of W / H, or None.
+    - ``pixel_range``: (min, max) of h * w, or None.
+    - ``input_size``: a fixed (h, w) the network needs (inputs are resized keeping aspect and padded).
+    - ``pad_value``: RGB in [0, 1] written where an input must be padded.
+    - ``camera_input``: whether the network uses the patch K.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    stride: int = Field(1, ge=1)
+    render_focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
+    canonical_focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
+    aspect_range: Optional[tuple[float, float]] = None
+    pixel_range: Optional[tuple[int, int]] = None
+    input_size: Optional[tuple[int, int]] = None
+    pad_value: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    camera_input: bool = False
+
+    @field_validator("aspect_range")
+    @classmethod
+    def _check_aspect(cls, v: Optional[tuple[float, float]]) -> Optional[tuple[float, float]]:
+        if v is not None and not (0 < v[0] <= v[1] < float("inf")):
+            raise ValueError(f"aspect_range must be (min, max) with 0 < min <= max, got {v}")
+        return v
+
+    @field_validator("pixel_range")
+    @classmethod
+    def _check_pixels(cls, v: Optional[tuple[int, int]]) -> Optional[tuple[int, int]]:
+        if v is not None and not (0 < v[0] <= v[1]):
+            raise ValueError(f"pixel_range must be (min, max) pixel counts with 0 < min <= max, got {v}")
+        return v
+
+    @field_validator("input_size")
+    @classmethod
+    def _check_input_size(cls, v: Optional[tuple[int, int]]) -> Optional[tuple[int, int]]:
+        if v is not None and not (v[0] >= 1 and v[1] >= 1):
+            raise ValueError(f"input_size must be (h, w) with positive sides, got {v}")
+        return v
+
+    @field_validator("pad_value")
+    @classmethod
+    def _check_pad(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(0.0 <= c <= 1.0 for c in v):
+            raise ValueError(f"pad_value must be RGB in [0, 1], got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _check_input_size_stride(self) -> InputConstraints:
+        if self.input_size is not None and (self.input_size[0] % self.stride or self.input_size[1] % self.stride):
+            raise ValueError(f"input_size {self.input_size} is not a multiple of stride {self.stride}")
+        return self
+
+    def size_violations(self, size: tuple[int, int]) -> list[str]:
+        """Why a patch of size (h, w) cannot be fed as it is (empty when it can)."""
+        h, w = size
+        reasons = []
+        if self.input_size is not None:
+            return reasons
+        if h % self.stride or w % self.stride:
+            reasons.append(f"sides must be multiples of stride {self.stride}")
+        if self.aspect_range is not None and not (self.aspect_range[0] - 1e-9 <= w / h <= self.aspect_range[1] + 1e-9):
+            reasons.append(f"W/H = {w / h:.3f} outside aspect_range {self.aspect_range}")
+        if self.pixel_range is not None and not (self.pixel_range[0] <= h * w <= self.pixel_range[1]):
+            reasons.append(f"h*w = {h * w} outside pixel_range {self.pixel_range}")
+        return reasons

@@ -1,0 +1,224 @@
+"""Patch extraction: colour by warp (bilinear ``grid_sample``) or crop (slices), ground-truth depth by splat or nearest.
+
+Convention: pixel centres at integer coordinates; ``grid_sample`` with ``align_corners=False`` reads
+x_n = (2x + 1) / W - 1. A patch pixel p' reads the image at H^-1 p'; it is valid when that point
+lies inside [-0.5, W - 0.5] x [-0.5, H - 0.5] and in front of the image camera.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .geometry import pixel_grid
+from .layout import PatchCamera, PatchLayout
+
+__all__ = ["extract_patches", "extract_depth", "patch_valid_mask", "DepthPatches", "SPARSE_DENSITY"]
+
+#: ``sparse="auto"`` treats a depth map with fewer valid pixels than this fraction as sparse (LiDAR).
+SPARSE_DENSITY = 0.5
+
+
+def _source_points(layout: PatchLayout, device, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image points read by every patch pixel, (N, h, w, 2), and their homogeneous scale (N, h, w)."""
+    h, w = layout.patch_size
+    g = pixel_grid((h, w), dtype=torch.float64, device=device)
+    Hinv = torch.as_tensor(np.stack([np.linalg.inv(p.H) for p in layout.patches]), dtype=torch.float64, device=device)
+    q = torch.einsum("nij,hwj->nhwi", Hinv[:, :, :2], g) + Hinv[:, None, None, :, 2]
+    s = q[..., 2]
+    return (q[..., :2] / s.unsqueeze(-1)).to(dtype), s.to(dtype)
+
+
+def patch_valid_mask(layout: PatchLayout, device=None) -> torch.Tensor:
+    """Which patch pixels see the image, (N, h, w) bool (False where the patch leaves the image)."""
+    H_img, W_img = layout.image_size
+    h, w = layout.patch_size
+    if layout.patches[0].is_crop:
+        out = torch.zeros((len(layout), h, w), dtype=torch.bool, device=device)
+        for i, p in enumerate(layout.patches):
+            (ys, xs), (pys, pxs) = _crop_overlap(p, layout.image_size)
+            out[i, pys, pxs] = True
+        return out
+    xy, s = _source_points(layout, device)
+    x, y = xy[..., 0], xy[..., 1]
+    return (s > 0) & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
+
+
+def _crop_overlap(p: PatchCamera, image_size: tuple[int, int]) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
+    """Slices of the image and of the crop patch that overlap."""
+    H_img, W_img = image_size
+    h, w = p.size
+    x0, y0 = p.crop_offset
+    xa, xb = max(x0, 0), min(x0 + w, W_img)
+    ya, yb = max(y0, 0), min(y0 + h, H_img)
+    xb, yb = max(xa, xb), max(ya, yb)
+    return (slice(ya, yb), slice(xa, xb)), (slice(ya - y0, yb - y0), slice(xa - x0, xb - x0))
+
+
+def _check_layouts(images: torch.Tensor, layouts: Sequence[PatchLayout]) -> None:
+    if not isinstance(images, torch.Tensor) or images.ndim != 4:
+        raise ValueError("images must be a (3, H, W) tensor with one layout, or (B, 3, H, W) with a list of B layouts")
+    if len(layouts) != images.shape[0]:
+        raise ValueError(f"got {images.shape[0]} images but {len(layouts)} layouts")
+    sizes = {lay.patch_size for lay in layouts}
+    if len(sizes) != 1:
+        raise ValueError(f"all layouts of one call must share a patch size, got {sorted(sizes)}")
+    for i, lay in enumerate(layouts):
+        if not isinstance(lay, PatchLayout):
+            raise TypeError(f"layout[{i}] must be a PatchLayout, got {type(lay).__name__}")
+        if tuple(images.shape[-2:]) != tuple(lay.image_size):
+            raise ValueError(f"image {i} is {tuple(images.shape[-2:])} but its layout was planned for {lay.image_size}")
+
+
+def extract_patches(
+    images: torch.Tensor, layout: Union[PatchLayout, Sequence[PatchLayout]], *, fill: Union[float, Sequence[float]] = 0.0,
+) -> Union[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """Extract the patches of a layout: (3, H, W) -> (N, 3, h, w).
+
+    For a batch (B, 3, H, W) with a list of B layouts (K and N may differ per image) returns the flat
+    (sum N, 3, h, w) tensor and the (sum N,) index of each patch's image. Warp patches are sampled
+    bilinearly in one ``grid_sample`` call for the whole batch; crop patches are plain slices
+    (bit-exact). Patch pixels outside the image are set to ``fill`` (a value or RGB).
+    """
+    single = isinstance(layout, PatchLayout)
+    if single:
+        if not isinstance(images, torch.Tensor) or images.ndim != 3:
+            raise ValueError("images must be a (3, H, W) tensor when one PatchLayout is given")
+        images = images.unsqueeze(0)
+        layouts = [layout]
+    else:
+        layouts = list(layout)
+    _check_layouts(images, layouts)
+    B, C, H_img, W_img = images.shape
+    h, w = layouts[0].patch_size
+    counts = [len(lay) for lay in layouts]
+    index = torch.repeat_interleave(torch.arange(B, device=images.device), torch.tensor(counts, device=images.device))
+    fill_t = torch.as_tensor(fill, dtype=images.dtype, device=images.device).reshape(-1, 1, 1)
+    if fill_t.numel() not in (1, C):
+        raise ValueError(f"fill must be a value or one per channel ({C}), got {fill!r}")
+    if all(lay.patches[0].is_crop for lay in layouts):
+        out = fill_t.expand(C, h, w).repeat(sum(counts), 1, 1, 1)
+        k = 0
+        for b, lay in enumerate(layouts):
+            for p in lay.patches:
+                (ys, xs), (pys, pxs) = _crop_overlap(p, (H_img, W_img))
+                out[k, :, pys, pxs] = images[b, :, ys, xs]
+                k += 1
+        return out if single else (out, index)
+    n_max = max(counts)
+    grids = torch.full((B, n_max, h, w, 2), -4.0, dtype=images.dtype if images.is_floating_point() else torch.float32,
+                       device=images.device)
+    valid = torch.zeros((B, n_max, h, w), dtype=torch.bool, device=images.device)
+    for b, lay in enumerate(layouts):
+        xy, s = _source_points(lay, images.device, grids.dtype)
+        x, y = xy[..., 0], xy[..., 1]
+        ok = (s > 0) & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
+        gx = (2 * x + 1) / W_img - 1
+        gy = (2 * y + 1) / H_img - 1
+        grids[b, : len(lay)] = torch.where(ok.unsqueeze(-1), torch.stack((gx, gy), -1), torch.full_like(xy, -4.0))
+        valid[b, : len(lay)] = ok
+    src = images if images.is_floating_point() else images.float()
+    sampled = F.grid_sample(src, grids.reshape(B, n_max * h, w, 2), mode="bilinear", padding_mode="border",
+                            align_corners=False)
+    sampled = sampled.reshape(B, C, n_max, h, w).permute(0, 2, 1, 3, 4)
+    sampled = torch.where(valid.unsqueeze(2), sampled, fill_t.to(sampled.dtype))
+    keep = torch.cat([torch.arange(n, device=images.device) + b * n_max for b, n in enumerate(counts)])
+    patches = sampled.reshape(B * n_max, C, h, w)[keep]
+    return patches if single else (patches, index)
+
+
+class DepthPatches(NamedTuple):
+    """Ground-truth depth seen by each patch camera.
+
+    ``depth`` (N, h, w) z-depth of the patch camera, 0 = invalid; ``in_patch`` (N,) source points
+    whose projection lies in the patch; ``kept`` (N,) patch pixels that received one; ``collided``
+    (N,) points lost because a nearer one took the same patch pixel (0 for dense maps).
+    """
+
+    depth: torch.Tensor
+    in_patch: torch.Tensor
+    kept: torch.Tensor
+    collided: torch.Tensor
+
+
+def _as_depth_tensor(depth, layout: PatchLayout) -> torch.Tensor:
+    if isinstance(depth, np.ndarray):
+        depth = torch.from_numpy(np.ascontiguousarray(depth))
+    if not isinstance(depth, torch.Tensor):
+        raise TypeError(f"depth must be an (H, W) numpy array or tensor, got {type(depth).__name__}")
+    if depth.ndim == 3 and depth.shape[0] == 1:
+        depth = depth[0]
+    if depth.ndim != 2 or tuple(depth.shape) != tuple(layout.image_size):
+        raise ValueError(f"depth must be (H, W) = {layout.image_size} like the layout's image, got {tuple(depth.shape)}")
+    if not depth.is_floating_point():
+        raise TypeError(f"depth must hold metres as floats, got dtype {depth.dtype}")
+    return torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth))
+
+
+def extract_depth(depth, layout: PatchLayout, *, sparse: Union[bool, str] = "auto") -> DepthPatches:
+    """Ground-truth z-depth into each patch camera: z' = z r_z (DESIGN.md), 0 = invalid.
+
+    Sparse maps (LiDAR, KITTI annotated depth; ``sparse="auto"``: fewer than ``SPARSE_DENSITY`` of the
+    pixels valid) are splatted: each valid point goes to the patch pixel nearest its exact
+    projection, the nearest depth wins, collisions are counted. Dense maps are inverse-sampled
+    with nearest. Crop patches are slices either way.
+    """
+    z_img = _as_depth_tensor(depth, layout)
+    if sparse == "auto":
+        sparse = float((z_img > 0).float().mean()) < SPARSE_DENSITY
+    elif not isinstance(sparse, bool):
+        raise ValueError(f"sparse must be True, False or 'auto', got {sparse!r}")
+    return _splat_depth(z_img, layout) if sparse else _sample_depth(z_img, layout)
+
+
+def _splat_depth(z_img: torch.Tensor, layout: PatchLayout) -> DepthPatches:
+    h, w = layout.patch_size
+    ys, xs = torch.nonzero(z_img > 0, as_tuple=True)
+    z = z_img[ys, xs].double()
+    pts = torch.stack((xs.double(), ys.double(), torch.ones_like(z)), 1)
+    N = len(layout)
+    out = torch.zeros((N, h, w), dtype=z_img.dtype, device=z_img.device)
+    in_patch = torch.zeros(N, dtype=torch.long)
+    kept = torch.zeros(N, dtype=torch.long)
+    for i, p in enumerate(layout.patches):
+        q = pts @ torch.as_tensor(p.H, dtype=torch.float64, device=z_img.device).T
+        r_z = q[:, 2]
+        front = r_z > 0
+        u = torch.floor(q[:, 0] / r_z + 0.5)
+        v = torch.floor(q[:, 1] / r_z + 0.5)
+        hit = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        flat = (v[hit] * w + u[hit]).long()
+        buf = torch.full((h * w,), float("inf"), dtype=torch.float64, device=z_img.device)
+        buf.scatter_reduce_(0, flat, z[hit] * r_z[hit], reduce="amin")
+        filled = torch.isfinite(buf)
+        in_patch[i] = int(hit.sum())
+        kept[i] = int(filled.sum())
+        out[i] = torch.where(filled, buf, torch.zeros_like(buf)).reshape(h, w).to(z_img.dtype)
+    return DepthPatches(out, in_patch, kept, in_patch - kept)
+
+
+def _sample_depth(z_img: torch.Tensor, layout: PatchLayout) -> DepthPatches:
+    H_img, W_img = layout.image_size
+    h, w = layout.patch_size
+    N = len(layout)
+    if layout.patches[0].is_crop:
+        out = torch.zeros((N, h, w), dtype=z_img.dtype, device=z_img.device)
+        for i, p in enumerate(layout.patches):
+            (ys, xs), (pys, pxs) = _crop_overlap(p, layout.image_size)
+            out[i, pys, pxs] = z_img[ys, xs]
+    else:
+        xy, s = _source_points(layout, z_img.device, torch.float64)
+        xi = torch.floor(xy[..., 0] + 0.5)
+        yi = torch.floor(xy[..., 1] + 0.5)
+        ok = (s > 0) & (xi >= 0) & (xi < W_img) & (yi >= 0) & (yi < H_img)
+        xi = torch.where(ok, xi, torch.zeros_like(xi)).long()
+        yi = torch.where(ok, yi, torch.zeros_like(yi)).long()
+        H = torch.as_tensor(np.stack([p.H for p in layout.patches]), dtype=torch.float64, device=z_img.device)
+        r_z = H[:, 2, 0, None, None] * xi + H[:, 2, 1, None, None] * yi + H[:, 2, 2, None, None]
+        z = z_img[yi, xi].double() * r_z
+        out = torch.where(ok & (z > 0), z, torch.zeros_like(z)).to(z_img.dtype)
+    n_valid = (out > 0).flatten(1).sum(1).cpu()
+    return DepthPatches(out, n_valid, n_valid, torch.zeros_like(n_valid))

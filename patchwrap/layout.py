@@ -1,0 +1,525 @@
+"""Patch cameras and the layout planner (seed paper section 4.1, DESIGN.md "Layout").
+
+Convention: image pixels with integer centres; patch centres (x, y) in image pixels; sizes (h, w);
+K, R, H float64 3x3 with R = R_patch_from_image and H = K_patch R K_image^-1 (image to patch).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Iterator, Literal, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .camera import Intrinsics
+from .constraints import InputConstraints
+from .geometry import (
+    Rotation,
+    homography_image_to_patch,
+    patch_corners,
+    patch_intrinsics,
+    rotation_toward,
+    rotation_x,
+    rotation_y,
+)
+
+__all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "coverage_mask"]
+
+Method = Literal["warp", "crop", "full"]
+
+#: Patch aspect ratios W/H tried when the constraints leave the aspect free (the paper's 5.5: about 1.5).
+DEFAULT_ASPECTS = (1.0, 1.25, 1.5, 1.75, 2.0)
+PREFERRED_ASPECT = 1.5
+#: Layouts whose coverage is within this of the best are equivalent; ties go to f' = f, then aspect 1.5.
+COVERAGE_TOLERANCE = 0.005
+_ROW_SAMPLES = 129
+_MAX_PATCHES_PER_ROW = 256
+#: Shapes whose row is searched after ranking at the default row.
+_REFINED = 6
+_REFINE_STEPS = 3
+_REFINE_SAMPLES = 33
+
+
+@dataclass(frozen=True, eq=False)
+class PatchCamera:
+    """One patch: a virtual camera sharing the image camera's optical centre.
+
+    ``center`` (x, y) image pixels; ``size`` (h, w); ``K`` the patch intrinsics; ``R`` =
+    R_patch_from_image; ``H`` = K R K_image^-1 (image to patch pixels); ``crop_offset`` (x0, y0),
+    the image pixel of the patch's top-left pixel, for crop patches (R = I), else None.
+    """
+
+    center: tuple[float, float]
+    size: tuple[int, int]
+    K: np.ndarray
+    R: np.ndarray
+    H: np.ndarray
+    crop_offset: Optional[tuple[int, int]] = None
+
+    @property
+    def focal(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def is_crop(self) -> bool:
+        return self.crop_offset is not None
+
+    def footprint(self) -> np.ndarray:
+        """The patch's four corners in the image, (4, 2), clockwise from the top-left."""
+        q = np.concatenate([patch_corners(self.size), np.ones((4, 1))], axis=1) @ np.linalg.inv(self.H).T
+        return q[:, :2] / q[:, 2:3]
+
+
+@dataclass(frozen=True, eq=False)
+class PatchLayout:
+    """The patch cameras of one image: what extraction and merging read.
+
+    ``coverage`` is the fraction of image pixels at least one patch sees.
+    """
+
+    image_size: tuple[int, int]
+    K: np.ndarray
+    patches: tuple[PatchCamera, ...]
+    method: Method
+    rotation: Rotation = "upright"
+    padding: float = 0.0
+    coverage: float = field(default=float("nan"))
+
+    def __len__(self) -> int:
+        return len(self.patches)
+
+    def __iter__(self) -> Iterator[PatchCamera]:
+        return iter(self.patches)
+
+    def __getitem__(self, i: int) -> PatchCamera:
+        return self.patches[i]
+
+    @property
+    def patch_size(self) -> tuple[int, int]:
+        return self.patches[0].size
+
+    @property
+    def focal(self) -> float:
+        return self.patches[0].focal
+
+    def K_patches(self, *, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+        """Patch intrinsics stacked, (N, 3, 3)."""
+        return torch.as_tensor(np.stack([p.K for p in self.patches]), dtype=dtype, device=device)
+
+    def homographies(self, *, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+        """Image-to-patch homographies stacked, (N, 3, 3)."""
+        return torch.as_tensor(np.stack([p.H for p in self.patches]), dtype=dtype, device=device)
+
+    def describe(self) -> str:
+        h, w = self.patch_size
+        return (
+            f"{self.method} layout: {len(self)} patches of {h}x{w} at f'={self.focal:.1f} "
+            f"covering {100 * self.coverage:.1f}% of the {self.image_size[0]}x{self.image_size[1]} image"
+        )
+
+
+def make_patch(
+    K_image: np.ndarray, center: tuple[float, float], size: tuple[int, int], *, method: Method = "warp",
+    focal: Optional[float] = None, rotation: Rotation = "upright",
+) -> PatchCamera:
+    """The patch camera of one patch centred at image point ``center``.
+
+    Convention: warp patches get K_patch of DESIGN.md (principal point ((w-1)/2, (h-1)/2), focal
+    f', default the image fy) and R toward the centre; crop patches snap the centre so that the
+    patch's top-left pixel is the integer image pixel (x0, y0), with K_patch = K.cropped(x0, y0), R = I.
+    """
+    K_image = np.asarray(K_image, np.float64)
+    h, w = size
+    if method == "warp":
+        f = float(K_image[1, 1]) if focal is None else float(focal)
+        K_patch = patch_intrinsics(size, f)
+        R = rotation_toward(K_image, center, rotation)
+        return PatchCamera((float(center[0]), float(center[1])), (h, w), K_patch, R,
+                           homography_image_to_patch(K_patch, R, K_image))
+    x0 = int(math.floor(center[0] - (w - 1) / 2 + 0.5))
+    y0 = int(math.floor(center[1] - (h - 1) / 2 + 0.5))
+    K_patch = Intrinsics.from_matrix(K_image).cropped(x0, y0).numpy()
+    R = np.eye(3)
+    return PatchCamera((x0 + (w - 1) / 2, y0 + (h - 1) / 2), (h, w), K_patch, R,
+                       homography_image_to_patch(K_patch, R, K_image), crop_offset=(x0, y0))
+
+
+def coverage_mask(layout: PatchLayout, step: int = 1) -> np.ndarray:
+    """Boolean map of the image pixels (every ``step``-th) that some patch sees, (H // step, W // step)."""
+    H_img, W_img = layout.image_size
+    ys = np.arange(0, H_img, step, dtype=np.float64)
+    xs = np.arange(0, W_img, step, dtype=np.float64)
+    X, Y = np.meshgrid(xs, ys)
+    pts = np.stack([X, Y, np.ones_like(X)], axis=-1)
+    seen = np.zeros(X.shape, dtype=bool)
+    for p in layout.patches:
+        seen |= _inside_patch(pts @ p.H.T, p.size)
+    return seen
+
+
+def _inside_patch(q: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    h, w = size
+    z = q[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = q[..., 0] / z
+        v = q[..., 1] / z
+    return (z > 0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Vectorised footprints for the planner: many centres of one (size, focal) at once.
+
+
+@dataclass(frozen=True)
+class _Shape:
+    method: Method
+    size: tuple[int, int]
+    focal: float
+    rotation: Rotation
+
+
+def _rotations(K_image: np.ndarray, centers: np.ndarray, rotation: Rotation) -> np.ndarray:
+    d = (centers - K_image[:2, 2]) / np.diag(K_image)[:2]
+    dx, dy = d[:, 0], d[:, 1]
+    if rotation == "upright":
+        a, b = np.arctan(dy / np.sqrt(1 + dx * dx)), np.arctan(dx)
+        first, second = _batch_rot("x", a), _batch_rot("y", b)
+    else:
+        a, b = np.arctan(dx / np.sqrt(1 + dy * dy)), np.arctan(dy)
+        first, second = _batch_rot("y", a), _batch_rot("x", b)
+    return first @ second
+
+
+def _batch_rot(axis: str, angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    if axis == "x":
+        R[:, 0, 0] = 1
+        R[:, 1, 1], R[:, 1, 2], R[:, 2, 1], R[:, 2, 2] = c, -s, s, c
+    else:
+        R[:, 1, 1] = 1
+        R[:, 0, 0], R[:, 0, 2], R[:, 2, 0], R[:, 2, 2] = c, -s, s, c
+    return R
+
+
+def _patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: _Shape) -> np.ndarray:
+    """(M, 3, 3) maps patch pixels -> image pixels (H^-1) for M centres."""
+    h, w = shape.size
+    if shape.method == "crop":
+        x0 = np.floor(centers[:, 0] - (w - 1) / 2 + 0.5)
+        y0 = np.floor(centers[:, 1] - (h - 1) / 2 + 0.5)
+        M = np.tile(np.eye(3), (len(centers), 1, 1))
+        M[:, 0, 2], M[:, 1, 2] = x0, y0
+        return M
+    Kp_inv = np.linalg.inv(patch_intrinsics(shape.size, shape.focal))
+    R = _rotations(K_image, centers, shape.rotation)
+    return K_image @ np.transpose(R, (0, 2, 1)) @ Kp_inv
+
+
+def _map(M: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    q = np.einsum("mij,pj->mpi", M, pts)
+    z = q[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return q[..., :2] / z[..., None], z
+
+
+def _admissible(K_image: np.ndarray, image_size: tuple[int, int], centers: np.ndarray, shape: _Shape,
+                padding: float) -> np.ndarray:
+    H_img, W_img = image_size
+    M = _patch_to_image(K_image, centers, shape)
+    if padding <= 0:
+        c = np.concatenate([patch_corners(shape.size), np.ones((4, 1))], axis=1)
+        xy, z = _map(M, c)
+        tol = 1e-6
+        ok = np.all(z > 0, axis=1)
+        ok &= np.all((xy[..., 0] >= -0.5 - tol) & (xy[..., 0] <= W_img - 0.5 + tol), axis=1)
+        ok &= np.all((xy[..., 1] >= -0.5 - tol) & (xy[..., 1] <= H_img - 0.5 + tol), axis=1)
+        return ok
+    h, w = shape.size
+    n = 12
+    gy = (np.arange(n) + 0.5) / n * h - 0.5
+    gx = (np.arange(n) + 0.5) / n * w - 0.5
+    X, Y = np.meshgrid(gx, gy)
+    g = np.stack([X.ravel(), Y.ravel(), np.ones(X.size)], axis=1)
+    xy, z = _map(M, g)
+    inside = (z > 0) & (xy[..., 0] >= -0.5) & (xy[..., 0] <= W_img - 0.5) & (xy[..., 1] >= -0.5) & (xy[..., 1] <= H_img - 0.5)
+    return 1.0 - inside.mean(axis=1) <= padding + 1e-9
+
+
+def _interval(K_image, image_size, shape, padding, *, along: Literal["x", "y"], at: float) -> Optional[tuple[float, float]]:
+    """The admissible range of centres along a row (along="x", y = at) or a column (x = at)."""
+    H_img, W_img = image_size
+    extent = W_img if along == "x" else H_img
+    s = np.linspace(-0.5, extent - 0.5, _ROW_SAMPLES)
+
+    def centers(v: np.ndarray) -> np.ndarray:
+        other = np.full_like(v, at)
+        return np.stack([v, other], 1) if along == "x" else np.stack([other, v], 1)
+
+    ok = _admissible(K_image, image_size, centers(s), shape, padding)
+    if not ok.any():
+        return None
+    idx = np.flatnonzero(ok)
+    mid = (extent - 1) / 2
+    # the run of admissible samples closest to the middle of the image
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    run = min(runs, key=lambda r: 0.0 if s[r[0]] <= mid <= s[r[-1]] else min(abs(s[r[0]] - mid), abs(s[r[-1]] - mid)))
+    lo_in, hi_in = s[run[0]], s[run[-1]]
+    lo_out = s[run[0] - 1] if run[0] > 0 else None
+    hi_out = s[run[-1] + 1] if run[-1] + 1 < len(s) else None
+    ends = np.array([[lo_in, lo_in if lo_out is None else lo_out], [hi_in, hi_in if hi_out is None else hi_out]])
+    for _ in range(_REFINE_STEPS):
+        t = np.linspace(0.0, 1.0, _REFINE_SAMPLES)
+        pts = ends[:, :1] + t * (ends[:, 1:] - ends[:, :1])
+        ok = _admissible(K_image, image_size, centers(pts.ravel()), shape, padding).reshape(2, -1)
+        last = np.array([_last_true_prefix(r) for r in ok])
+        ends = np.stack([pts[np.arange(2), last], pts[np.arange(2), np.minimum(last + 1, _REFINE_SAMPLES - 1)]], 1)
+    return float(ends[0, 0]), float(ends[1, 0])
+
+
+def _last_true_prefix(ok: np.ndarray) -> int:
+    """Index of the last True of the leading run of True values (ok[0] is True)."""
+    bad = np.flatnonzero(~ok)
+    return int(bad[0] - 1) if len(bad) else len(ok) - 1
+
+
+def _row_extent(K_image, centers: np.ndarray, shape: _Shape, y: float) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right x where each footprint's quadrilateral crosses the image row y."""
+    M = _patch_to_image(K_image, centers, shape)
+    c = np.concatenate([patch_corners(shape.size), np.ones((4, 1))], axis=1)
+    xy, _ = _map(M, c)
+    a, b = xy, np.roll(xy, -1, axis=1)
+    dy = b[..., 1] - a[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (y - a[..., 1]) / dy
+    hit = (t >= 0) & (t <= 1) & (dy != 0)
+    x = a[..., 0] + t * (b[..., 0] - a[..., 0])
+    left = np.where(hit, x, np.inf).min(axis=1)
+    right = np.where(hit, x, -np.inf).max(axis=1)
+    return left, right
+
+
+def _row_centers(K_image, shape: _Shape, interval: tuple[float, float], y: float, n: Optional[int]) -> np.ndarray:
+    lo, hi = interval
+    if n is None:
+        if hi - lo < 1.0:
+            n = 1
+        else:
+            for n in range(2, _MAX_PATCHES_PER_ROW + 1):
+                xs = np.linspace(lo, hi, n)
+                left, right = _row_extent(K_image, np.stack([xs, np.full(n, y)], 1), shape, y)
+                if np.all(right[:-1] > left[1:]):
+                    break
+    xs = np.array([(lo + hi) / 2]) if n == 1 else np.linspace(lo, hi, n)
+    return np.stack([xs, np.full(len(xs), y)], 1)
+
+
+def _grid(image_size: tuple[int, int], step: int) -> np.ndarray:
+    H_img, W_img = image_size
+    X, Y = np.meshgrid(np.arange(0, W_img, step, dtype=np.float64), np.arange(0, H_img, step, dtype=np.float64))
+    return np.stack([X.ravel(), Y.ravel(), np.ones(X.size)], axis=1)
+
+
+def _coverage(K_image, shape: _Shape, centers: np.ndarray, grid: np.ndarray) -> float:
+    M = _patch_to_image(K_image, centers, shape)
+    H = np.linalg.inv(M)
+    seen = np.zeros(len(grid), dtype=bool)
+    for Hi in H:
+        seen |= _inside_patch(grid @ Hi.T, shape.size)
+    return float(seen.mean())
+
+
+def _place(K_image, image_size, shape, padding, rows: int, num_patches: Optional[int],
+           row_y: Optional[float], spread: float = 0.7) -> Optional[np.ndarray]:
+    """Centres of a layout of this shape, or None when no centre is admissible.
+
+    One row sits at ``row_y``, by default the middle of the admissible centre rows on the
+    principal column (where the keystones of the side patches have the most room). Several
+    rows are spaced uniformly over ``spread`` of that admissible range, around its middle.
+    """
+    col = _column_interval(K_image, image_size, shape, padding)
+    if col is None:
+        return None
+    if rows == 1:
+        ys = [min(max((col[0] + col[1]) / 2 if row_y is None else row_y, col[0]), col[1])]
+    else:
+        mid, half = (col[0] + col[1]) / 2, spread * (col[1] - col[0]) / 2
+        ys = list(np.linspace(mid - half, mid + half, rows))
+    out = []
+    for y in ys:
+        iv = _interval(K_image, image_size, shape, padding, along="x", at=y)
+        if iv is None:
+            return None
+        out.append(_row_centers(K_image, shape, iv, y, num_patches))
+    return np.concatenate(out)
+
+
+def _column_interval(K_image, image_size, shape, padding) -> Optional[tuple[float, float]]:
+    cx = min(max(float(K_image[0, 2]), 0.0), image_size[1] - 1.0)
+    return _interval(K_image, image_size, shape, padding, along="y", at=cx)
+
+
+def _round_to(v: float, stride: int) -> int:
+    return max(stride, int(round(v / stride)) * stride)
+
+
+def _candidate_shapes(
+    K_image: np.ndarray, image_size: tuple[int, int], c: InputConstraints, method: Method,
+    patch_size: Optional[tuple[int, int]], focal: Optional[float], rotation: Rotation, rows: int = 1,
+) -> list[_Shape]:
+    f_img = float(K_image[1, 1])
+    if method == "crop":
+        focals = [f_img]
+    elif focal is not None:
+        focals = [float(focal)]
+    elif c.render_focal is not None:
+        focals = [c.render_focal]
+    elif c.pixel_range is not None or c.input_size is not None:
+        focals = [f_img * s for s in (0.625, 0.8, 1.0, 1.25, 1.6)]
+    else:
+        focals = [f_img]
+    if patch_size is not None:
+        return [_Shape(method, patch_size, f, rotation) for f in focals]
+    H_img, W_img = image_size
+    fy, fx = float(K_image[1, 1]), float(K_image[0, 0])
+    cy, cx = float(K_image[1, 2]), float(K_image[0, 2])
+    vfov = math.atan((cy + 0.5) / fy) + math.atan((H_img - 0.5 - cy) / fy)
+    hfov = math.atan((cx + 0.5) / fx) + math.atan((W_img - 0.5 - cx) / fx)
+    if c.input_size is not None:
+        aspects = [c.input_size[1] / c.input_size[0]]
+    elif c.aspect_range is not None:
+        lo, hi = c.aspect_range
+        aspects = sorted({min(max(a, lo), hi) for a in DEFAULT_ASPECTS} | ({lo} if hi < 1 else set()))
+    else:
+        aspects = list(DEFAULT_ASPECTS)
+    shapes = []
+    stride = 1 if c.input_size is not None else c.stride
+    for f in focals:
+        if method == "crop":
+            h_max, w_max = H_img, W_img
+        else:
+            h_max = int(2 * f * math.tan(min(vfov, math.pi * 0.95) / 2))
+            w_max = int(2 * f * math.tan(min(hfov, math.pi * 0.95) / 2))
+        h_max = (h_max // stride) * stride
+        if h_max < stride:
+            continue
+        hs = sorted({_round_to(h_max * t, stride) for t in np.linspace(0.4 / rows, 1.0, 13)})
+        for h in hs:
+            if h > h_max:
+                continue
+            for a in aspects:
+                w = _round_to(h * a, stride)
+                if w > w_max or c.size_violations((h, w)):
+                    continue
+                shapes.append(_Shape(method, (h, w), f, rotation))
+    return shapes
+
+
+def plan_layout(
+    image_size: tuple[int, int],
+    K,
+    *,
+    constraints: Optional[InputConstraints] = None,
+    method: Method = "warp",
+    patch_size: Optional[tuple[int, int]] = None,
+    num_patches: Optional[int] = None,
+    focal: Optional[float] = None,
+    rows: int = 1,
+    padding: float = 0.0,
+    rotation: Rotation = "upright",
+) -> PatchLayout:
+    """Plan the patch cameras for an image of ``image_size`` = (H, W) seen by ``K``.
+
+    Centres lie on ``rows`` horizontal lines, uniformly spaced from the leftmost to the rightmost
+    admissible centre (the footprint inside the image, or at most ``padding`` of the patch
+    outside). What the arguments leave free (f' unless fixed by ``focal`` or the constraints'
+    ``render_focal``; h and w within the constraints; the row; n) is searched for the largest
+    covered area; n is the smallest count whose adjacent footprints overlap along the row.
+    ``method="full"`` is one patch, the whole image.
+    """
+    from .validation import check_intrinsics, check_layout_args
+
+    K_image = check_intrinsics(K, "K")
+    c = constraints if constraints is not None else InputConstraints()
+    image_size, patch_size = check_layout_args(
+        image_size=image_size, method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
+        rows=rows, padding=padding, rotation=rotation, constraints=c, K_image=K_image,
+    )
+    if method == "full":
+        H_img, W_img = image_size
+        patch = make_patch(K_image, ((W_img - 1) / 2, (H_img - 1) / 2), image_size, method="crop")
+        return PatchLayout(image_size, K_image, (patch,), "full", rotation, 0.0, 1.0)
+
+    shapes = _candidate_shapes(K_image, image_size, c, method, patch_size, focal, rotation, rows)
+    step = max(1, min(image_size) // 48)
+    grid = _grid(image_size, step)
+    f_img = float(K_image[1, 1])
+    scored = []
+    for shape in shapes:
+        centers = _place(K_image, image_size, shape, padding, rows, num_patches, None)
+        if centers is None:
+            continue
+        cov = _coverage(K_image, shape, centers, grid)
+        h, w = shape.size
+        scored.append((cov, abs(math.log(shape.focal / f_img)), abs(w / h - PREFERRED_ASPECT), -h, shape, centers))
+    if not scored:
+        raise ValueError(_no_footprint_message(image_size, K_image, shapes, padding, method))
+    scored.sort(key=lambda s: -s[0])
+    refine = _best_row if rows == 1 else _best_spread
+    scored = [(refine(K_image, image_size, s[4], padding, num_patches, s[5], grid, rows),) for s in scored[:_REFINED]]
+    scored = [(cov, abs(math.log(sh.focal / f_img)), abs(sh.size[1] / sh.size[0] - PREFERRED_ASPECT),
+               -sh.size[0], sh, c) for (cov, sh, c), in scored]
+    best_cov = max(s[0] for s in scored)
+    pool = [s for s in scored if s[0] >= best_cov - COVERAGE_TOLERANCE]
+    _, _, _, _, shape, centers = min(pool, key=lambda s: (s[1], s[2], s[3], -s[0]))
+    patches = tuple(make_patch(K_image, (cx_, cy_), shape.size, method=method, focal=shape.focal, rotation=rotation)
+                    for cx_, cy_ in centers)
+    layout = PatchLayout(image_size, K_image, patches, method, rotation, float(padding))
+    object.__setattr__(layout, "coverage", float(coverage_mask(layout).mean()))
+    return layout
+
+
+def _best_spread(K_image, image_size, shape, padding, num_patches, centers, grid, rows):
+    """(coverage, shape, centres) of the best spacing of several rows for this shape."""
+    best = (_coverage(K_image, shape, centers, grid), shape, centers)
+    for spread in (0.3, 0.4, 0.5, 0.6, 0.8, 0.9, 1.0):
+        cand = _place(K_image, image_size, shape, padding, rows, num_patches, None, spread)
+        if cand is not None:
+            cov = _coverage(K_image, shape, cand, grid)
+            if cov > best[0] + 1e-4:
+                best = (cov, shape, cand)
+    return best
+
+
+def _best_row(K_image, image_size, shape, padding, num_patches, centers, grid, rows=1):
+    """(coverage, shape, centres) of the best single row for this shape: a coarse then a fine scan."""
+    best = (_coverage(K_image, shape, centers, grid), shape, centers)
+    col = _column_interval(K_image, image_size, shape, padding)
+    if col is None or col[1] - col[0] < 1:
+        return best
+    lo, hi = col
+    for _ in range(2):
+        for y in np.linspace(lo, hi, 9):
+            cand = _place(K_image, image_size, shape, padding, 1, num_patches, float(y))
+            if cand is None:
+                continue
+            cov = _coverage(K_image, shape, cand, grid)
+            if cov > best[0] + 1e-4:
+                best = (cov, shape, cand)
+        y0, step = best[2][0, 1], (hi - lo) / 8
+        lo, hi = max(col[0], y0 - step), min(col[1], y0 + step)
+    return best
+
+
+def _no_footprint_message(image_size, K_image, shapes: Sequence[_Shape], padding: float, method: Method) -> str:
+    H_img, W_img = image_size
+    if not shapes:
+        return (f"no admissible footprint: no patch size satisfies the constraints for the {H_img}x{W_img} "
+                f"image (fy={K_image[1, 1]:.1f})")
+    tried = ", ".join(f"{s.size[0]}x{s.size[1]} at f'={s.focal:.1f}" for s in shapes[:4])
+    more = f" and {len(shapes) - 4} more" if len(shapes) > 4 else ""
+    return (f"no admissible footprint: no {method} patch ({tried}{more}) fits inside the {H_img}x{W_img} image "
+            f"(fy={K_image[1, 1]:.1f}, padding={padding}); a patch of height h at f' fits only if "
+            f"h / f' <= about {H_img / K_image[1, 1]:.3f}: use a smaller patch, a larger focal or padding > 0")

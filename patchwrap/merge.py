@@ -1,0 +1,147 @@
+"""Re-project patch depths into the image camera and merge them (seed paper eq. 14-15, DESIGN.md "Merge").
+
+Convention: for image pixel p, q = H p gives the continuous patch coordinate u = (q_x, q_y) / q_z and
+r_z = q_z; the patch's z-depth z' read at the nearest patch pixel of u gives z = z' / r_z. Weights
+are merged in the log domain (running max per pixel), so the narrow Gaussian never underflows to 0/0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Literal, Optional, Union
+
+import math
+
+import numpy as np
+import torch
+
+from .layout import PatchLayout
+
+__all__ = ["merge_patches", "MergedDepth", "Weight", "footprint_box"]
+
+Weight = Union[Literal["gaussian", "uniform"], Callable[[torch.Tensor, torch.Tensor, int, int], torch.Tensor]]
+
+
+@dataclass
+class MergedDepth:
+    """The merged map of one image: ``depth`` (H, W) float32 metres (0 where not valid), ``valid``
+    (H, W) bool, ``coverage`` (H, W) int patches that predicted each pixel, ``spread`` (H, W) weighted
+    standard deviation of the overlapping estimates (0 where coverage is 1)."""
+
+    depth: torch.Tensor
+    valid: torch.Tensor
+    coverage: torch.Tensor
+    spread: torch.Tensor
+
+
+def footprint_box(H: np.ndarray, size: tuple[int, int], image_size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Integer pixel box (x0, x1, y0, y1), half-open, of the image pixels a patch can reach."""
+    H_img, W_img = image_size
+    h, w = size
+    c = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [w - 0.5, h - 0.5, 1], [-0.5, h - 0.5, 1]])
+    q = c @ np.linalg.inv(H).T
+    if np.any(q[:, 2] <= 0):
+        return 0, W_img, 0, H_img
+    x, y = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+    x0 = int(np.clip(math.floor(x.min()), 0, W_img))
+    x1 = int(np.clip(math.ceil(x.max()) + 1, 0, W_img))
+    y0 = int(np.clip(math.floor(y.min()), 0, H_img))
+    y1 = int(np.clip(math.ceil(y.max()) + 1, 0, H_img))
+    return x0, x1, y0, y1
+
+
+def _log_weight(weight: Weight, u: torch.Tensor, v: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    if weight == "gaussian":
+        return -((u - (w - 1) / 2) ** 2 + (v - (h - 1) / 2) ** 2) / (w + h)
+    if weight == "uniform":
+        return torch.zeros_like(u)
+    return torch.as_tensor(weight(u, v, h, w), dtype=u.dtype, device=u.device).expand_as(u)
+
+
+def merge_patches(
+    patch_depths: torch.Tensor,
+    layout: PatchLayout,
+    *,
+    weight: Weight = "gaussian",
+    confidence: Optional[torch.Tensor] = None,
+) -> MergedDepth:
+    """Merge (N, h, w) patch z-depths into the image camera of ``layout``.
+
+    Patch pixels with depth <= 0 or non-finite are not merged. ``weight``: ``"gaussian"`` (eq. 14,
+    centred on K_patch's principal point), ``"uniform"`` or a callable ``(u, v, h, w) -> log-weight``
+    on continuous patch coordinates. ``confidence`` (N, h, w) >= 0 multiplies the weights. Memory is
+    O(H W) whatever N (one patch at a time); each patch only touches its footprint's box.
+    Accumulates in float32 at least, whatever the input dtype.
+    """
+    if not isinstance(patch_depths, torch.Tensor):
+        raise TypeError(f"patch_depths must be an (N, h, w) tensor, got {type(patch_depths).__name__}")
+    h, w = layout.patch_size
+    N = len(layout)
+    if patch_depths.ndim == 4 and patch_depths.shape[1] == 1:
+        patch_depths = patch_depths[:, 0]
+    if tuple(patch_depths.shape) != (N, h, w):
+        raise ValueError(f"patch_depths must be (N, h, w) = {(N, h, w)} for this layout, got {tuple(patch_depths.shape)}")
+    if confidence is not None:
+        if confidence.ndim == 4 and confidence.shape[1] == 1:
+            confidence = confidence[:, 0]
+        if tuple(confidence.shape) != (N, h, w):
+            raise ValueError(f"confidence must be (N, h, w) = {(N, h, w)}, got {tuple(confidence.shape)}")
+    if not (weight in ("gaussian", "uniform") or callable(weight)):
+        raise ValueError(f"weight must be 'gaussian', 'uniform' or a callable (u, v, h, w) -> log-weight, got {weight!r}")
+    acc = torch.promote_types(patch_depths.dtype, torch.float32) if patch_depths.is_floating_point() else torch.float32
+    device = patch_depths.device
+    H_img, W_img = layout.image_size
+    m = torch.full((H_img, W_img), -math.inf, dtype=acc, device=device)
+    s0 = torch.zeros((H_img, W_img), dtype=acc, device=device)
+    s1 = torch.zeros_like(s0)
+    s2 = torch.zeros_like(s0)
+    z_ref = torch.zeros_like(s0)
+    count = torch.zeros((H_img, W_img), dtype=torch.int32, device=device)
+    depths = patch_depths.to(acc)
+    for i, p in enumerate(layout.patches):
+        x0, x1, y0, y1 = footprint_box(p.H, (h, w), (H_img, W_img))
+        if x1 <= x0 or y1 <= y0:
+            continue
+        ys = torch.arange(y0, y1, dtype=torch.float64, device=device)
+        xs = torch.arange(x0, x1, dtype=torch.float64, device=device)
+        Hm = torch.as_tensor(p.H, dtype=torch.float64, device=device)
+        qz = Hm[2, 0] * xs[None, :] + Hm[2, 1] * ys[:, None] + Hm[2, 2]
+        u = ((Hm[0, 0] * xs[None, :] + Hm[0, 1] * ys[:, None] + Hm[0, 2]) / qz).to(acc)
+        v = ((Hm[1, 0] * xs[None, :] + Hm[1, 1] * ys[:, None] + Hm[1, 2]) / qz).to(acc)
+        r_z = qz.to(acc)
+        ok = (r_z > 0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+        iu = torch.floor(u + 0.5).clamp_(0, w - 1).long()
+        iv = torch.floor(v + 0.5).clamp_(0, h - 1).long()
+        zp = depths[i][iv, iu]
+        ok &= torch.isfinite(zp) & (zp > 0)
+        lw = _log_weight(weight, u, v, h, w)
+        if confidence is not None:
+            c = confidence[i].to(acc)[iv, iu]
+            ok &= torch.isfinite(c) & (c > 0)
+            lw = lw + torch.log(torch.where(c > 0, c, torch.ones_like(c)))
+        ok &= torch.isfinite(lw)
+        if not bool(ok.any()):
+            continue
+        z = torch.where(ok, zp / torch.where(ok, r_z, torch.ones_like(r_z)), torch.zeros_like(zp))
+        lw = torch.where(ok, lw, torch.full_like(lw, -math.inf))
+        box = (slice(y0, y1), slice(x0, x1))
+        m_old = m[box]
+        m_new = torch.maximum(m_old, lw)
+        first = ok & (count[box] == 0)
+        scale = torch.where(torch.isfinite(m_old), torch.exp(m_old - m_new), torch.zeros_like(m_old))
+        e = torch.where(ok, torch.exp(lw - m_new), torch.zeros_like(lw))
+        ref = torch.where(first, z, z_ref[box])
+        d = torch.where(ok, z - ref, torch.zeros_like(z))
+        s0[box] = s0[box] * scale + e
+        s1[box] = s1[box] * scale + e * d
+        s2[box] = s2[box] * scale + e * d * d
+        m[box] = m_new
+        z_ref[box] = ref
+        count[box] += ok.to(torch.int32)
+    valid = count > 0
+    safe = torch.where(valid, s0, torch.ones_like(s0))
+    mean_d = s1 / safe
+    depth = torch.where(valid, z_ref + mean_d, torch.zeros_like(s0))
+    var = (s2 / safe - mean_d * mean_d).clamp_min(0)
+    spread = torch.where(count > 1, var.sqrt(), torch.zeros_like(var))
+    return MergedDepth(depth.float(), valid, count, spread.float())

@@ -1,0 +1,108 @@
+"""Fit patches to what a model accepts: resize and pad on the way in, undo both on the way out.
+
+The only place in patchwrap that resizes, pads and rescales depth. Convention: resizing by
+(sx, sy) = (w'/w, h'/h) moves K as fx' = sx fx, cx' = sx (cx + 0.5) - 0.5; padding by (top, left)
+shifts c by (left, top); a canonical-focal model's depth is multiplied by f_effective / canonical_focal
+once, f_effective being the x focal of the input the network saw.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from .constraints import InputConstraints
+
+__all__ = ["InputTransform", "plan_model_input"]
+
+
+@dataclass(frozen=True)
+class InputTransform:
+    """How an (h, w) patch becomes the network's input: resize to ``resized``, pad to ``input_size``.
+
+    ``pad`` = (top, left) of the resized patch inside the input.
+    """
+
+    patch_size: tuple[int, int]
+    resized: tuple[int, int]
+    input_size: tuple[int, int]
+    pad: tuple[int, int]
+    pad_value: tuple[float, float, float]
+    canonical_focal: float | None
+
+    @property
+    def scale(self) -> tuple[float, float]:
+        return self.resized[1] / self.patch_size[1], self.resized[0] / self.patch_size[0]
+
+    @property
+    def is_identity(self) -> bool:
+        return self.resized == self.patch_size == self.input_size
+
+    def intrinsics(self, K_patch: torch.Tensor) -> torch.Tensor:
+        """K of the network input for patch cameras (b, 3, 3)."""
+        sx, sy = self.scale
+        K = K_patch.clone()
+        K[:, 0, 0] *= sx
+        K[:, 1, 1] *= sy
+        K[:, 0, 2] = sx * (K_patch[:, 0, 2] + 0.5) - 0.5 + self.pad[1]
+        K[:, 1, 2] = sy * (K_patch[:, 1, 2] + 0.5) - 0.5 + self.pad[0]
+        return K
+
+    def images(self, patches: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Patches (b, 3, h, w) -> network input (b, 3, H_in, W_in); invalid pixels get the pad value."""
+        fill = torch.tensor(self.pad_value, dtype=patches.dtype, device=patches.device).view(1, 3, 1, 1)
+        x = torch.where(valid.unsqueeze(1), patches, fill)
+        if self.resized != self.patch_size:
+            down = self.resized[0] < self.patch_size[0]
+            x = F.interpolate(x, size=self.resized, mode="bilinear", align_corners=False, antialias=down)
+        if self.input_size != self.resized:
+            out = fill.expand(x.shape[0], 3, *self.input_size).clone()
+            t, l = self.pad
+            out[:, :, t : t + self.resized[0], l : l + self.resized[1]] = x
+            x = out
+        return x
+
+    def output(self, y: torch.Tensor, K_in: torch.Tensor, *, is_depth: bool) -> torch.Tensor:
+        """Network output (b, H_in, W_in) -> patch map (b, h, w); depth rescaled if canonical."""
+        t, l = self.pad
+        y = y[:, t : t + self.resized[0], l : l + self.resized[1]]
+        if self.resized != self.patch_size:
+            mode = "bilinear" if is_depth else "nearest-exact"
+            kw = {"align_corners": False} if mode == "bilinear" else {}
+            y = F.interpolate(y.unsqueeze(1), size=self.patch_size, mode=mode, **kw)[:, 0]
+        if is_depth and self.canonical_focal is not None:
+            y = y * (K_in[:, 0, 0].to(y.dtype) / self.canonical_focal).view(-1, 1, 1)
+        return y
+
+
+def plan_model_input(patch_size: tuple[int, int], constraints: InputConstraints) -> InputTransform:
+    """The resize and padding that make an (h, w) patch acceptable to the model.
+
+    A fixed ``input_size`` gets a keep-aspect resize and centred padding; otherwise the patch is
+    resized only to enter ``pixel_range`` and padded (never resized) for ``aspect_range`` and ``stride``.
+    """
+    c = constraints
+    h, w = patch_size
+    if c.input_size is not None:
+        H_in, W_in = c.input_size
+        s = min(H_in / h, W_in / w)
+        hr, wr = min(H_in, max(1, round(h * s))), min(W_in, max(1, round(w * s)))
+    else:
+        hr, wr = h, w
+        if c.pixel_range is not None and not (c.pixel_range[0] <= h * w <= c.pixel_range[1]):
+            target = min(max(h * w, c.pixel_range[0]), c.pixel_range[1])
+            s = math.sqrt(target / (h * w))
+            hr, wr = max(1, round(h * s)), max(1, round(w * s))
+        H_in, W_in = hr, wr
+        if c.aspect_range is not None:
+            if W_in / H_in < c.aspect_range[0]:
+                W_in = math.ceil(H_in * c.aspect_range[0])
+            elif W_in / H_in > c.aspect_range[1]:
+                H_in = math.ceil(W_in / c.aspect_range[1])
+        H_in = math.ceil(H_in / c.stride) * c.stride
+        W_in = math.ceil(W_in / c.stride) * c.stride
+    pad = ((H_in - hr) // 2, (W_in - wr) // 2)
+    return InputTransform((h, w), (hr, wr), (H_in, W_in), pad, c.pad_value, c.canonical_focal)

@@ -1,0 +1,156 @@
+"""Checks at the public boundary: clear ValueError/TypeError naming the argument and the expected form."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Optional
+
+import numpy as np
+import torch
+
+from .camera import Intrinsics
+from .constraints import InputConstraints
+
+__all__ = ["check_intrinsics", "check_intrinsics_batch", "check_layout_args", "check_image", "METHODS", "WEIGHTS", "ROTATIONS"]
+
+METHODS = ("warp", "crop", "full")
+ROTATIONS = ("upright", "paper")
+WEIGHTS = ("gaussian", "uniform")
+
+
+def check_intrinsics(K: Any, name: str = "K") -> np.ndarray:
+    """One camera as a float64 3x3 array, from a 3x3 array/tensor/list or an Intrinsics."""
+    if isinstance(K, Intrinsics):
+        return K.numpy()
+    if isinstance(K, (str, bytes)) or K is None:
+        raise TypeError(f"{name} must be a 3x3 matrix or an Intrinsics, got {type(K).__name__}")
+    M = _to_numpy(K, name)
+    if M.shape != (3, 3):
+        raise ValueError(f"{name} must be a 3x3 intrinsics matrix, got shape {tuple(M.shape)}")
+    try:
+        return Intrinsics.from_matrix(M).numpy()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: {exc}") from None
+
+
+def check_intrinsics_batch(K: Any, batch: int, name: str = "K") -> list[np.ndarray]:
+    """A camera per image: one 3x3 (shared), (B, 3, 3), or a sequence of B cameras."""
+    if isinstance(K, Intrinsics):
+        return [K.numpy()] * batch
+    if isinstance(K, (list, tuple)) and K and isinstance(K[0], Intrinsics):
+        Ks = [check_intrinsics(k, f"{name}[{i}]") for i, k in enumerate(K)]
+    else:
+        M = _to_numpy(K, name)
+        if M.shape == (3, 3):
+            return [check_intrinsics(M, name)] * batch
+        if M.ndim != 3 or M.shape[1:] != (3, 3):
+            raise ValueError(f"{name} must be 3x3 or (B, 3, 3), got shape {tuple(M.shape)}")
+        Ks = [check_intrinsics(m, f"{name}[{i}]") for i, m in enumerate(M)]
+    if len(Ks) != batch:
+        raise ValueError(f"{name} holds {len(Ks)} cameras but the image batch holds {batch} images")
+    return Ks
+
+
+def _to_numpy(K: Any, name: str) -> np.ndarray:
+    if isinstance(K, torch.Tensor):
+        if K.is_complex():
+            raise TypeError(f"{name} must be real, got a complex tensor")
+        return K.detach().to("cpu", torch.float64).numpy()
+    try:
+        M = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a numeric 3x3 matrix (array, tensor, nested list) or an Intrinsics, "
+                        f"got {type(K).__name__}") from None
+    return M
+
+
+def check_size(size: Any, name: str) -> tuple[int, int]:
+    """An (h, w) pair of positive integers."""
+    try:
+        h, w = size
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be an (h, w) pair of positive integers, got {size!r}") from None
+    for v in (h, w):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be an (h, w) pair of positive integers, got {size!r}")
+    return int(h), int(w)
+
+
+def check_choice(value: Any, options: tuple[str, ...], name: str) -> str:
+    if not isinstance(value, str) or value not in options:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
+    return value
+
+
+def check_layout_args(
+    *, image_size: Any, method: Any, patch_size: Any, num_patches: Any, focal: Any, rows: Any, padding: Any,
+    rotation: Any, constraints: InputConstraints, K_image: np.ndarray,
+) -> tuple[tuple[int, int], Optional[tuple[int, int]]]:
+    """Validate plan_layout's arguments; returns (image_size, patch_size)."""
+    image_size = check_size(image_size, "image_size")
+    check_choice(method, METHODS, "method")
+    check_choice(rotation, ROTATIONS, "rotation")
+    if not isinstance(constraints, InputConstraints):
+        raise TypeError(f"constraints must be an InputConstraints, got {type(constraints).__name__}")
+    if patch_size is not None:
+        patch_size = check_size(patch_size, "patch_size")
+        problems = constraints.size_violations(patch_size)
+        if problems:
+            raise ValueError(f"patch_size {patch_size} breaks the model's constraints: {'; '.join(problems)}")
+    if num_patches is not None and (isinstance(num_patches, bool) or not isinstance(num_patches, (int, np.integer))
+                                    or num_patches < 1):
+        raise ValueError(f"num_patches must be a positive integer or None, got {num_patches!r}")
+    if focal is not None:
+        if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
+            raise ValueError(f"focal must be a finite number > 0 or None, got {focal!r}")
+        if method == "crop":
+            raise ValueError("focal is refused with method='crop': a crop keeps the image focal (f' = f); "
+                             "resize the image explicitly to change scale")
+    if isinstance(rows, bool) or not isinstance(rows, (int, np.integer)) or rows < 1:
+        raise ValueError(f"rows must be a positive integer, got {rows!r}")
+    if isinstance(padding, bool) or not isinstance(padding, (int, float)) or not (0.0 <= padding < 1.0):
+        raise ValueError(f"padding must be a fraction in [0, 1), got {padding!r}")
+    if method == "full" and any(v is not None for v in (patch_size, num_patches, focal)):
+        raise ValueError("method='full' runs the model on the whole image: patch_size, num_patches and focal must be None")
+    return image_size, patch_size
+
+
+def check_image(image: Any, name: str = "image") -> tuple[torch.Tensor, bool, bool]:
+    """Normalise an image or batch to float32 (B, 3, H, W) in [0, 1].
+
+    Accepts numpy (H, W, 3) uint8 RGB (or float in [0, 1]), (B, H, W, 3); torch (3, H, W) or
+    (B, 3, H, W), uint8 or float in [0, 1]. Returns (batch, was_numpy, was_batched).
+    """
+    if isinstance(image, np.ndarray):
+        if image.ndim not in (3, 4) or image.shape[-1] != 3:
+            raise ValueError(f"{name} as a numpy array must be (H, W, 3) or (B, H, W, 3) RGB, got shape {image.shape}")
+        batched = image.ndim == 4
+        t = torch.from_numpy(np.ascontiguousarray(image))
+        t = t.permute(0, 3, 1, 2) if batched else t.permute(2, 0, 1)
+        was_numpy = True
+    elif isinstance(image, torch.Tensor):
+        if image.ndim not in (3, 4) or image.shape[-3] != 3:
+            raise ValueError(f"{name} as a tensor must be (3, H, W) or (B, 3, H, W) RGB, got shape {tuple(image.shape)}")
+        batched = image.ndim == 4
+        t = image
+        was_numpy = False
+    else:
+        raise TypeError(f"{name} must be a numpy array (H, W, 3) or a torch tensor (3, H, W) / (B, 3, H, W), "
+                        f"got {type(image).__name__}")
+    if not batched:
+        t = t.unsqueeze(0)
+    if t.dtype == torch.uint8:
+        t = t.float() / 255.0
+    elif t.is_floating_point():
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name} has non-finite values (NaN or inf)")
+        t = t.float()
+        lo, hi = float(t.min()), float(t.max())
+        if lo < -1e-3 or hi > 1.0 + 1e-3:
+            raise ValueError(f"{name} as floats must be RGB in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
+                             "(divide 0-255 images by 255, or pass uint8)")
+    else:
+        raise TypeError(f"{name} must be uint8 or floating point in [0, 1], got dtype {t.dtype}")
+    if t.shape[-2] < 1 or t.shape[-1] < 1:
+        raise ValueError(f"{name} is empty, shape {tuple(t.shape)}")
+    return t, was_numpy, batched

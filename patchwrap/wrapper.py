@@ -1,0 +1,277 @@
+"""``PatchWrapper(model).predict(image, K)``: plan, extract, predict per patch, re-project and merge.
+
+``predict_patches`` does the work on normalised inputs; ``PatchWrapper`` validates its settings
+once, caches layouts per (image size, K) and converts inputs and outputs (numpy in, numpy out).
+"""
+
+from __future__ import annotations
+
+import inspect
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Callable, Literal, Optional, Sequence, Union
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from .constraints import InputConstraints
+from .extract import extract_patches, patch_valid_mask
+from .geometry import Rotation
+from .layout import Method, PatchLayout, plan_layout
+from .merge import MergedDepth, Weight, merge_patches
+from .model_input import plan_model_input
+from .validation import check_image, check_intrinsics_batch
+
+__all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model"]
+
+PatchModel = Callable[[torch.Tensor, torch.Tensor], Any]
+
+
+class WrapperSettings(BaseModel):
+    """Settings of a PatchWrapper, validated once when it is built."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+
+    method: Method = "warp"
+    patch_size: Optional[tuple[int, int]] = None
+    num_patches: Optional[int] = Field(None, ge=1)
+    focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
+    rows: int = Field(1, ge=1)
+    padding: float = Field(0.0, ge=0.0, lt=1.0)
+    rotation: Rotation = "upright"
+    batch_size: int = Field(16, ge=1)
+    weight: Union[Literal["gaussian", "uniform"], Callable] = "gaussian"
+    dtype: Optional[Literal["float32", "float16", "bfloat16"]] = None
+    invalid_depth: Literal["raise", "mask"] = "raise"
+
+    @field_validator("patch_size")
+    @classmethod
+    def _positive(cls, v):
+        if v is not None and (v[0] < 1 or v[1] < 1):
+            raise ValueError(f"patch_size must be (h, w) with positive sides, got {v}")
+        return v
+
+
+@dataclass
+class DepthPrediction:
+    """Merged prediction: ``depth`` (H, W) or (B, H, W) float32 metres, 0 where not ``valid``;
+    ``coverage`` patches per pixel; ``spread`` weighted std of the overlapping estimates;
+    ``layout`` a PatchLayout (a list for a batch)."""
+
+    depth: Any
+    valid: Any
+    coverage: Any
+    spread: Any
+    layout: Union[PatchLayout, list[PatchLayout]]
+
+
+def as_patch_model(model: Callable) -> PatchModel:
+    """The model as ``f(images, K_patches)``: a callable taking one argument gets images only."""
+    target = model.forward if isinstance(model, torch.nn.Module) else model
+    try:
+        params = inspect.signature(target).parameters.values()
+    except (TypeError, ValueError):
+        return model
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    if any(p.kind == p.VAR_POSITIONAL for p in params) or len(positional) >= 2:
+        return model
+    return lambda images, K: model(images)
+
+
+def _model_device(model: Any) -> torch.device:
+    if isinstance(model, torch.nn.Module):
+        for t in model.parameters():
+            return t.device
+        for t in model.buffers():
+            return t.device
+    return torch.device("cpu")
+
+
+def _split_output(out: Any, b: int, size: tuple[int, int]) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+    conf = None
+    if isinstance(out, dict):
+        if "depth" not in out:
+            raise ValueError(f"model returned a dict without 'depth' (keys: {sorted(out)})")
+        conf = out.get("confidence")
+        out = out["depth"]
+    if not isinstance(out, torch.Tensor):
+        raise TypeError(f"model must return a tensor (b, h, w) / (b, 1, h, w) or a dict with 'depth', got {type(out).__name__}")
+
+    def shaped(t: torch.Tensor, what: str) -> torch.Tensor:
+        if t.ndim == 4 and t.shape[1] == 1:
+            t = t[:, 0]
+        if tuple(t.shape) != (b, *size):
+            raise ValueError(f"model {what} must be ({b}, {size[0]}, {size[1]}) or ({b}, 1, {size[0]}, {size[1]}) "
+                             f"for an input of ({b}, 3, {size[0]}, {size[1]}), got {tuple(t.shape)}")
+        return t.float()
+
+    return shaped(out, "depth"), None if conf is None else shaped(conf, "confidence")
+
+
+def predict_patches(
+    model: PatchModel,
+    images: torch.Tensor,
+    layouts: Sequence[PatchLayout],
+    *,
+    constraints: InputConstraints,
+    settings: WrapperSettings,
+    device: torch.device,
+) -> list[MergedDepth]:
+    """Run ``model`` on every patch of ``layouts`` (one per image of ``images`` (B, 3, H, W)) and merge.
+
+    Patches of all images go through the model in batches of ``settings.batch_size``; outputs are
+    checked, cropped/resized back to the patch (``plan_model_input``) and merged per image.
+    """
+    groups: dict[tuple[int, int], list[int]] = {}
+    for b, lay in enumerate(layouts):
+        groups.setdefault(lay.patch_size, []).append(b)
+    results: list[Optional[MergedDepth]] = [None] * len(layouts)
+    amp_dtype = {"float16": torch.float16, "bfloat16": torch.bfloat16}.get(settings.dtype or "float32")
+    for size, members in groups.items():
+        lays = [layouts[b] for b in members]
+        patches, index = extract_patches(images[members].to(device), lays, fill=constraints.pad_value)
+        valid = torch.cat([patch_valid_mask(lay, device) for lay in lays])
+        K_patch = torch.cat([lay.K_patches(dtype=torch.float32, device=device) for lay in lays])
+        tf = plan_model_input(size, constraints)
+        depth_out = torch.empty((len(patches), *size), dtype=torch.float32, device=device)
+        conf_out: Optional[torch.Tensor] = None
+        for s in range(0, len(patches), settings.batch_size):
+            sl = slice(s, s + settings.batch_size)
+            x = tf.images(patches[sl], valid[sl])
+            K_in = tf.intrinsics(K_patch[sl])
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                out = model(x, K_in)
+            d, c = _split_output(out, x.shape[0], tf.input_size)
+            d = tf.output(d, K_in, is_depth=True)
+            bad = valid[sl] & ~(torch.isfinite(d) & (d > 0))
+            if bool(bad.any()):
+                n_bad = int(bad.sum())
+                if settings.invalid_depth == "raise":
+                    raise ValueError(f"model returned non-finite or non-positive depth at {n_bad} patch pixels; "
+                                     "pass invalid_depth='mask' to drop such pixels with a warning")
+                warnings.warn(f"masking {n_bad} patch pixels where the model returned non-finite or non-positive depth",
+                              RuntimeWarning, stacklevel=3)
+            depth_out[sl] = torch.where(valid[sl] & ~bad, d, torch.zeros_like(d))
+            if c is not None:
+                if conf_out is None:
+                    conf_out = torch.ones_like(depth_out)
+                conf_out[sl] = tf.output(c, K_in, is_depth=False)
+        offset = 0
+        for b, lay in zip(members, lays):
+            n = len(lay)
+            conf = None if conf_out is None else conf_out[offset : offset + n]
+            results[b] = merge_patches(depth_out[offset : offset + n], lay, weight=settings.weight, confidence=conf)
+            offset += n
+    return results  # type: ignore[return-value]
+
+
+class PatchWrapper:
+    """Make a monocular metric depth model predict on wide images patch by patch.
+
+    The model is called as ``model(images, K_patches)`` with images (b, 3, h, w) float32 RGB in
+    [0, 1] and K_patches (b, 3, 3) float32 on its device, and returns (b, h, w) / (b, 1, h, w) metric
+    z-depth of the patch camera, or a dict with ``"depth"`` and optionally ``"confidence"``. A callable
+    taking one argument gets images only. ``method`` is ``"warp"`` (rotated patch cameras, the seed
+    paper's method), ``"crop"`` or ``"full"`` (the whole image through the same path: the baseline).
+    """
+
+    _CACHE_SIZE = 32
+
+    def __init__(
+        self,
+        model: Callable,
+        *,
+        constraints: Optional[InputConstraints] = None,
+        method: Method = "warp",
+        patch_size: Optional[tuple[int, int]] = None,
+        num_patches: Optional[int] = None,
+        focal: Optional[float] = None,
+        rows: int = 1,
+        padding: float = 0.0,
+        rotation: Rotation = "upright",
+        batch_size: int = 16,
+        device: Union[str, torch.device, None] = None,
+        weight: Weight = "gaussian",
+        dtype: Union[str, torch.dtype, None] = None,
+        invalid_depth: Literal["raise", "mask"] = "raise",
+    ) -> None:
+        if not callable(model):
+            raise TypeError(f"model must be callable (a torch.nn.Module or a function), got {type(model).__name__}")
+        if constraints is None:
+            constraints = InputConstraints()
+        elif not isinstance(constraints, InputConstraints):
+            raise TypeError(f"constraints must be an InputConstraints, got {type(constraints).__name__}")
+        if isinstance(dtype, torch.dtype):
+            dtype = str(dtype).replace("torch.", "")
+        self.settings = WrapperSettings(
+            method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows, padding=padding,
+            rotation=rotation, batch_size=batch_size, weight=weight, dtype=dtype, invalid_depth=invalid_depth,
+        )
+        if patch_size is not None:
+            problems = constraints.size_violations(tuple(patch_size))
+            if problems:
+                raise ValueError(f"patch_size {tuple(patch_size)} breaks the model's constraints: {'; '.join(problems)}")
+        if method == "crop" and focal is not None:
+            raise ValueError("focal is refused with method='crop': a crop keeps the image focal (f' = f)")
+        if method == "full" and any(v is not None for v in (patch_size, num_patches, focal)):
+            raise ValueError("method='full' runs the model on the whole image: patch_size, num_patches and focal must be None")
+        self.model = model
+        self.constraints = constraints
+        self.device = torch.device(device) if device is not None else _model_device(model)
+        self._call = as_patch_model(model)
+        self._layouts: OrderedDict[tuple, PatchLayout] = OrderedDict()
+
+    def plan(self, image_size: tuple[int, int], K: Any) -> PatchLayout:
+        """The layout this wrapper uses for an image of ``image_size`` = (H, W) and camera ``K`` (cached)."""
+        (K_np,) = check_intrinsics_batch(K, 1)
+        key = (tuple(int(v) for v in image_size), K_np.tobytes())
+        if key in self._layouts:
+            self._layouts.move_to_end(key)
+            return self._layouts[key]
+        s = self.settings
+        layout = plan_layout(
+            key[0], K_np, constraints=self.constraints, method=s.method, patch_size=s.patch_size,
+            num_patches=s.num_patches, focal=s.focal, rows=s.rows, padding=s.padding, rotation=s.rotation,
+        )
+        self._layouts[key] = layout
+        if len(self._layouts) > self._CACHE_SIZE:
+            self._layouts.popitem(last=False)
+        return layout
+
+    def predict(self, image: Any, K: Any) -> DepthPrediction:
+        """Merged metric depth of ``image`` seen by ``K``.
+
+        ``image``: numpy (H, W, 3) uint8 RGB (or float in [0, 1]), torch (3, H, W) / (B, 3, H, W)
+        uint8 or float in [0, 1]. ``K``: 3x3 array/tensor, (B, 3, 3), or Intrinsics. numpy in ->
+        numpy out; torch in -> torch out on the input's device.
+        """
+        batch, was_numpy, batched = check_image(image, "image")
+        Ks = check_intrinsics_batch(K, batch.shape[0], "K")
+        H_img, W_img = batch.shape[-2:]
+        layouts = [self.plan((H_img, W_img), k) for k in Ks]
+        was_training = isinstance(self.model, torch.nn.Module) and self.model.training
+        if was_training:
+            self.model.eval()
+        try:
+            with torch.no_grad():
+                merged = predict_patches(self._call, batch, layouts, constraints=self.constraints,
+                                         settings=self.settings, device=self.device)
+        finally:
+            if was_training:
+                self.model.train()
+        return self._package(merged, layouts, image, was_numpy, batched)
+
+    __call__ = predict
+
+    @staticmethod
+    def _package(merged: list[MergedDepth], layouts: list[PatchLayout], image: Any, was_numpy: bool,
+                 batched: bool) -> DepthPrediction:
+        fields = {}
+        for name in ("depth", "valid", "coverage", "spread"):
+            t = torch.stack([getattr(m, name) for m in merged])
+            if not batched:
+                t = t[0]
+            fields[name] = t.cpu().numpy() if was_numpy else t.to(image.device)
+        return DepthPrediction(**fields, layout=layouts if batched else layouts[0])
