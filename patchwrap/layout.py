@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Iterator, Literal, Optional, Sequence
 
+import cv2
 import numpy as np
 import torch
 
@@ -25,7 +26,7 @@ from .geometry import (
     rotation_y,
 )
 
-__all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "coverage_mask"]
+__all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "coverage_mask", "enclosed_holes"]
 
 Method = Literal["warp", "crop", "full"]
 
@@ -322,13 +323,24 @@ def _grid(image_size: tuple[int, int], step: int) -> np.ndarray:
     return np.stack([X.ravel(), Y.ravel(), np.ones(X.size)], axis=1)
 
 
-def _coverage(K_image, shape: _Shape, centers: np.ndarray, grid: np.ndarray) -> float:
-    M = _patch_to_image(K_image, centers, shape)
-    H = np.linalg.inv(M)
+def _seen(K_image, shape: _Shape, centers: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    H = np.linalg.inv(_patch_to_image(K_image, centers, shape))
     seen = np.zeros(len(grid), dtype=bool)
     for Hi in H:
         seen |= _inside_patch(grid @ Hi.T, shape.size)
-    return float(seen.mean())
+    return seen
+
+
+def _coverage(K_image, shape: _Shape, centers: np.ndarray, grid: np.ndarray) -> float:
+    return float(_seen(K_image, shape, centers, grid).mean())
+
+
+def enclosed_holes(seen: np.ndarray) -> int:
+    """Pixels of a (H, W) coverage map that no patch sees yet are enclosed by seen pixels."""
+    n, labels = cv2.connectedComponents((~seen).astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    inner = np.isin(labels, border, invert=True) & ~seen
+    return int(inner.sum())
 
 
 def _place(K_image, image_size, shape, padding, rows: int, num_patches: Optional[int],
@@ -471,6 +483,10 @@ def plan_layout(
     scored = [(refine(K_image, image_size, s[4], padding, num_patches, s[5], grid, rows),) for s in scored[:_REFINED]]
     scored = [(cov, abs(math.log(sh.focal / f_img)), abs(sh.size[1] / sh.size[0] - PREFERRED_ASPECT),
                -sh.size[0], sh, c) for (cov, sh, c), in scored]
+    scored = [s for s in scored if s[0] >= 0]
+    if not scored:
+        raise ValueError(f"no admissible layout of {rows} rows without enclosed holes for the {image_size[0]}x"
+                         f"{image_size[1]} image: use fewer rows or a taller patch_size")
     best_cov = max(s[0] for s in scored)
     pool = [s for s in scored if s[0] >= best_cov - COVERAGE_TOLERANCE]
     _, _, _, _, shape, centers = min(pool, key=lambda s: (s[1], s[2], s[3], -s[0]))
@@ -483,14 +499,17 @@ def plan_layout(
 
 def _best_spread(K_image, image_size, shape, padding, num_patches, centers, grid, rows):
     """(coverage, shape, centres) of the best spacing of several rows for this shape."""
-    best = (_coverage(K_image, shape, centers, grid), shape, centers)
-    for spread in (0.3, 0.4, 0.5, 0.6, 0.8, 0.9, 1.0):
+    options = []
+    for spread in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0):
         cand = _place(K_image, image_size, shape, padding, rows, num_patches, None, spread)
         if cand is not None:
-            cov = _coverage(K_image, shape, cand, grid)
-            if cov > best[0] + 1e-4:
-                best = (cov, shape, cand)
-    return best
+            options.append((_coverage(K_image, shape, cand, grid), cand))
+    fine = _grid(image_size, 2)
+    fine_shape = ((image_size[0] + 1) // 2, (image_size[1] + 1) // 2)
+    for cov, cand in sorted(options, key=lambda o: -o[0])[:3]:
+        if not enclosed_holes(_seen(K_image, shape, cand, fine).reshape(fine_shape)):
+            return cov, shape, cand
+    return -1.0, shape, centers
 
 
 def _best_row(K_image, image_size, shape, padding, num_patches, centers, grid, rows=1):
