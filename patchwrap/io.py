@@ -1,0 +1,80 @@
+"""Atomic file writing and depth maps as images."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+__all__ = ["atomic_write", "write_depth_png", "write_json", "write_npy", "colorize_depth", "write_image"]
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
+    """Call ``write(tmp_path)`` then move the finished file onto ``path``: readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _imwrite(image: np.ndarray) -> Callable[[str], None]:
+    def write(tmp: str) -> None:
+        if not cv2.imwrite(tmp, image):
+            raise OSError(f"OpenCV could not write {tmp}")
+
+    return write
+
+
+def write_depth_png(path, depth: np.ndarray, scale: float = 256.0) -> Path:
+    """Depth (H, W) metres as a 16-bit PNG of value depth x scale (KITTI: 256), 0 = invalid."""
+    value = np.clip(np.nan_to_num(depth, nan=0.0) * scale + 0.5, 0, 65535).astype(np.uint16)
+    return atomic_write(path, _imwrite(value))
+
+
+def write_image(path, rgb: np.ndarray) -> Path:
+    """An (H, W, 3) uint8 RGB image (PNG or JPEG by suffix)."""
+    return atomic_write(path, _imwrite(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)))
+
+
+def write_npy(path, array: np.ndarray) -> Path:
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            np.save(fh, array)
+
+    return atomic_write(path, write)
+
+
+def write_json(path, data: Any) -> Path:
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as fh:
+            json.dump(data, fh, indent=2)
+            fh.write("\n")
+
+    return atomic_write(path, write)
+
+
+def colorize_depth(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Inverse-depth colour map (near = bright) as (H, W, 3) uint8 RGB, black where not valid."""
+    out = np.zeros((*depth.shape, 3), np.uint8)
+    if not valid.any():
+        return out
+    inv = np.zeros_like(depth, dtype=np.float32)
+    inv[valid] = 1.0 / depth[valid]
+    lo, hi = np.percentile(inv[valid], [2, 98])
+    norm = np.clip((inv - lo) / max(hi - lo, 1e-12), 0, 1)
+    colored = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
+    out[valid] = cv2.cvtColor(colored, cv2.COLOR_BGR2RGB)[valid]
+    return out

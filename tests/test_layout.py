@@ -1,0 +1,212 @@
+"""The layout planner: admissibility, coverage, holes, constraints, errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from patchwrap import InputConstraints, coverage_mask, plan_layout
+from patchwrap.layout import enclosed_holes
+from patchwrap.synthetic import demo_camera
+
+KITTI_SIZE = (375, 1242)
+KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
+
+
+def column_gaps(seen: np.ndarray) -> int:
+    """Invalid pixels lying between two valid pixels of the same column."""
+    gaps = 0
+    for col in seen.T:
+        idx = np.flatnonzero(col)
+        if len(idx):
+            gaps += idx[-1] - idx[0] + 1 - len(idx)
+    return int(gaps)
+
+
+def row_gaps(seen: np.ndarray, y: int) -> int:
+    idx = np.flatnonzero(seen[y])
+    return int(idx[-1] - idx[0] + 1 - len(idx)) if len(idx) else 0
+
+
+def footprints_inside(layout, tol=1e-6) -> bool:
+    H, W = layout.image_size
+    for p in layout.patches:
+        c = p.footprint()
+        if not (np.all(c[:, 0] >= -0.5 - tol) and np.all(c[:, 0] <= W - 0.5 + tol)
+                and np.all(c[:, 1] >= -0.5 - tol) and np.all(c[:, 1] <= H - 0.5 + tol)):
+            return False
+    return True
+
+
+def test_default_kitti_layout_covers_at_least_the_papers_layout():
+    paper = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(288, 498), focal=720.0)
+    default = plan_layout(KITTI_SIZE, KITTI_K)
+    assert 0.83 < paper.coverage < 0.86  # DESIGN.md measured 84%
+    assert default.coverage >= paper.coverage
+    assert footprints_inside(default)
+    # the coverage the layout reports is the fraction of pixels some patch sees
+    assert default.coverage == pytest.approx(coverage_mask(default).mean())
+
+
+@pytest.mark.parametrize("size,expected", [((352, 544), 0.60), ((300, 450), 0.85)])
+def test_coverage_of_fixed_sizes_matches_design_measurements(size, expected):
+    layout = plan_layout(KITTI_SIZE, KITTI_K, patch_size=size)
+    assert layout.coverage == pytest.approx(expected, abs=0.015)
+
+
+def test_centres_uniform_between_extreme_admissible_centres():
+    layout = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(300, 450), num_patches=5)
+    xs = np.array([p.center[0] for p in layout.patches])
+    assert np.allclose(np.diff(xs), np.diff(xs)[0], atol=1e-6)
+    assert len({p.center[1] for p in layout.patches}) == 1
+    assert footprints_inside(layout)
+    # moving the extreme patches outward by a pixel leaves the image: they are the extreme ones
+    from patchwrap import make_patch
+    y = layout.patches[0].center[1]
+    left = make_patch(KITTI_K, (xs[0] - 1.0, y), (300, 450))
+    right = make_patch(KITTI_K, (xs[-1] + 1.0, y), (300, 450))
+    from patchwrap.layout import PatchLayout
+    assert not footprints_inside(PatchLayout(KITTI_SIZE, KITTI_K, (left,), "warp"))
+    assert not footprints_inside(PatchLayout(KITTI_SIZE, KITTI_K, (right,), "warp"))
+
+
+def test_n_is_the_smallest_count_whose_footprints_overlap():
+    layout = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(300, 450))
+    n = len(layout)
+    seen = coverage_mask(layout)
+    y = int(round(layout.patches[0].center[1]))
+    assert row_gaps(seen, y) == 0
+    fewer = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(300, 450), num_patches=n - 1)
+    assert row_gaps(coverage_mask(fewer), y) > 0
+
+
+GRID = [
+    (KITTI_SIZE, KITTI_K, dict()),
+    (KITTI_SIZE, KITTI_K, dict(patch_size=(300, 450))),
+    (KITTI_SIZE, KITTI_K, dict(patch_size=(256, 256), num_patches=6)),
+    (KITTI_SIZE, KITTI_K, dict(patch_size=(200, 300), focal=500.0)),
+    (KITTI_SIZE, KITTI_K, dict(patch_size=(352, 480), focal=900.0, num_patches=4)),
+    (KITTI_SIZE, KITTI_K, dict(method="crop", patch_size=(300, 300))),
+    (KITTI_SIZE, KITTI_K, dict(rows=2, patch_size=(160, 240))),
+    ((900, 1600), demo_camera((900, 1600), 89.0), dict()),
+    ((900, 1600), demo_camera((900, 1600), 89.0), dict(patch_size=(512, 768), focal=700.0)),
+    ((480, 640), demo_camera((480, 640), 62.0), dict(patch_size=(320, 480))),
+    (KITTI_SIZE, demo_camera(KITTI_SIZE, 110.0), dict()),
+    (KITTI_SIZE, demo_camera(KITTI_SIZE, 110.0), dict(patch_size=(256, 384), focal=500.0, num_patches=7)),
+]
+
+
+@pytest.mark.parametrize("size,K,kwargs", GRID, ids=[f"{s[0]}x{s[1]}-{k}" for s, _, k in GRID])
+def test_valid_region_has_no_holes(size, K, kwargs):
+    """No enclosed hole and no gap inside a column.
+
+    Rows are not gap-free in general: side patches' keystone footprints reach higher than their
+    neighbours near the seams, so a row above the centre patch's top edge meets valid, invalid,
+    valid pixels. That notch is open to the image border, never enclosed.
+    """
+    layout = plan_layout(size, K, **kwargs)
+    seen = coverage_mask(layout)
+    assert enclosed_holes(seen) == 0
+    if layout.method == "crop" or kwargs.get("rows", 1) == 1:
+        assert column_gaps(seen) == 0
+    for y in sorted({int(round(p.center[1])) for p in layout.patches}):
+        assert row_gaps(seen, y) == 0
+    assert footprints_inside(layout)
+
+
+def test_constraints_shape_the_planned_patches():
+    c = InputConstraints(stride=14, aspect_range=(0.5, 2.5), pixel_range=(100_000, 180_000), camera_input=True)
+    layout = plan_layout(KITTI_SIZE, KITTI_K, constraints=c)
+    h, w = layout.patch_size
+    assert h % 14 == 0 and w % 14 == 0
+    assert 0.5 <= w / h <= 2.5
+    assert 100_000 <= h * w <= 180_000
+    assert footprints_inside(layout)
+
+
+def test_render_focal_is_honoured():
+    c = InputConstraints(stride=32, render_focal=715.0)
+    layout = plan_layout(KITTI_SIZE, KITTI_K, constraints=c)
+    assert layout.focal == 715.0
+    assert layout.patch_size[0] % 32 == 0 and layout.patch_size[1] % 32 == 0
+
+
+def test_crop_layout_keeps_image_focal_and_integer_offsets():
+    layout = plan_layout(KITTI_SIZE, KITTI_K, method="crop", patch_size=(300, 300))
+    for p in layout.patches:
+        assert p.focal == KITTI_K[0, 0]
+        x0, y0 = p.crop_offset
+        assert isinstance(x0, int) and isinstance(y0, int)
+        assert np.array_equal(p.R, np.eye(3))
+        assert p.K[0, 2] == KITTI_K[0, 2] - x0 and p.K[1, 2] == KITTI_K[1, 2] - y0
+
+
+def test_padding_lets_patches_leave_the_image_by_at_most_that_fraction():
+    from patchwrap.geometry import fraction_outside
+    layout = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(352, 544), padding=0.15)
+    tight = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(352, 544))
+    assert layout.coverage > tight.coverage
+    outside = [fraction_outside(p.H, p.size, KITTI_SIZE, samples=96) for p in layout.patches]
+    assert max(outside) <= 0.15 + 0.02
+    assert max(outside) > 0.05
+
+
+def test_full_layout_is_the_whole_image():
+    layout = plan_layout(KITTI_SIZE, KITTI_K, method="full")
+    assert len(layout) == 1
+    assert layout.patch_size == KITTI_SIZE
+    assert layout.patches[0].crop_offset == (0, 0)
+    assert layout.coverage == 1.0
+
+
+def test_paper_rotation_layout():
+    layout = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(300, 450), rotation="paper")
+    assert layout.rotation == "paper"
+    assert footprints_inside(layout)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(patch_size=(380, 500)), "no admissible footprint"),
+    (dict(patch_size=(300, 450), focal=400.0), "no admissible footprint"),
+    (dict(method="crop", focal=700.0), "focal"),
+    (dict(method="bogus"), "method"),
+    (dict(rotation="sideways"), "rotation"),
+    (dict(patch_size=(300, 0)), "patch_size"),
+    (dict(num_patches=0), "num_patches"),
+    (dict(padding=1.5), "padding"),
+    (dict(rows=0), "rows"),
+    (dict(method="full", patch_size=(300, 300)), "full"),
+])
+def test_bad_layout_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        plan_layout(KITTI_SIZE, KITTI_K, **kwargs)
+
+
+def test_no_admissible_footprint_names_the_sizes():
+    with pytest.raises(ValueError) as err:
+        plan_layout(KITTI_SIZE, KITTI_K, patch_size=(380, 500))
+    assert "380x500" in str(err.value) and "375x1242" in str(err.value)
+
+
+def test_patch_taller_than_image_is_fine_when_focal_allows_it():
+    """Refusal comes from the footprint, not from h > H: at f' = 2 f a 600-pixel patch fits."""
+    layout = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(600, 800), focal=2 * 721.5377)
+    assert layout.patch_size == (600, 800)
+    assert footprints_inside(layout)
+
+
+def test_patch_size_breaking_constraints_is_refused():
+    c = InputConstraints(stride=14)
+    with pytest.raises(ValueError, match="stride 14"):
+        plan_layout(KITTI_SIZE, KITTI_K, constraints=c, patch_size=(300, 450))
+
+
+def test_vertical_fit_rule():
+    """h / f' <= H / f is necessary: just above it no centre is admissible."""
+    f = KITTI_K[1, 1]
+    vfov = math.atan((KITTI_K[1, 2] + 0.5) / f) + math.atan((KITTI_SIZE[0] - 0.5 - KITTI_K[1, 2]) / f)
+    h_max = 2 * f * math.tan(vfov / 2)
+    with pytest.raises(ValueError):
+        plan_layout(KITTI_SIZE, KITTI_K, patch_size=(int(h_max) + 2, 400))

@@ -1,0 +1,229 @@
+"""PatchWrapper: the model contract, input and output forms, batching, and bad input."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from patchwrap import InputConstraints, Intrinsics, PatchWrapper
+from patchwrap.synthetic import DistanceOracle, render_scene
+
+SIZE = (120, 360)
+K = np.array([[200.0, 0.0, 179.5], [0.0, 200.0, 59.5], [0.0, 0.0, 1.0]])
+
+
+def constant_model(images, K_patch):
+    return torch.full((images.shape[0], images.shape[2], images.shape[3]), 7.0)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return render_scene(SIZE, K)
+
+
+def test_numpy_in_numpy_out():
+    img = (np.random.default_rng(0).random((*SIZE, 3)) * 255).astype(np.uint8)
+    pred = PatchWrapper(constant_model, patch_size=(96, 144)).predict(img, K)
+    assert isinstance(pred.depth, np.ndarray) and pred.depth.dtype == np.float32
+    assert pred.depth.shape == SIZE and pred.valid.shape == SIZE
+    assert np.allclose(pred.depth[pred.valid], 7.0 / 1.0, rtol=0.2)  # z = z'/r_z, r_z <= 1 off-centre
+    assert np.all(pred.depth[~pred.valid] == 0)
+    assert pred.coverage.max() >= 2
+
+
+def test_torch_batch_with_per_image_K(scene):
+    image, z_true = scene
+    K2 = Intrinsics.from_matrix(K).scaled(1.0).numpy().copy()
+    K2[0, 0] = K2[1, 1] = 230.0
+    batch = torch.stack([image, image])
+    wrapper = PatchWrapper(DistanceOracle(), patch_size=(96, 144))
+    pred = wrapper.predict(batch, torch.as_tensor(np.stack([K, K2])))
+    assert pred.depth.shape == (2, *SIZE) and isinstance(pred.depth, torch.Tensor)
+    assert isinstance(pred.layout, list) and len(pred.layout) == 2
+    single = wrapper.predict(image, K)
+    assert torch.allclose(pred.depth[0], single.depth)
+    v = single.valid
+    rel = ((single.depth[v] - z_true.float()[v]).abs() / z_true.float()[v])
+    assert rel.median() < 3e-3
+
+
+def test_one_argument_callable_gets_images_only():
+    seen = {}
+
+    def images_only(x):
+        seen["shape"] = tuple(x.shape)
+        return torch.ones(x.shape[0], 1, x.shape[2], x.shape[3]) * 3.0
+
+    pred = PatchWrapper(images_only, patch_size=(96, 144)).predict(torch.rand(3, *SIZE), K)
+    assert seen["shape"][1:] == (3, 96, 144)
+    assert float(pred.depth[pred.valid].min()) > 2.0
+
+
+def test_model_receives_patch_K_and_float_images_in_unit_range():
+    seen = {}
+
+    def model(x, Kp):
+        seen["x"], seen["K"] = x, Kp
+        return torch.ones(x.shape[0], x.shape[2], x.shape[3])
+
+    wrapper = PatchWrapper(model, patch_size=(96, 144))
+    wrapper.predict(np.full((*SIZE, 3), 255, np.uint8), K)
+    assert seen["x"].dtype == torch.float32 and float(seen["x"].max()) == 1.0
+    layout = wrapper.plan(SIZE, K)
+    assert torch.allclose(seen["K"], layout.K_patches(dtype=torch.float32)[: seen["K"].shape[0]])
+
+
+def test_train_mode_is_restored_and_no_grad():
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(3, 1, 1)
+            self.modes = []
+
+        def forward(self, x, Kp):
+            self.modes.append((self.training, torch.is_grad_enabled()))
+            return torch.nn.functional.softplus(self.conv(x)) + 1
+
+    net = Net().train()
+    PatchWrapper(net, patch_size=(96, 144)).predict(torch.rand(3, *SIZE), K)
+    assert net.training
+    assert set(net.modes) == {(False, False)}
+
+
+def test_batches_of_at_most_batch_size():
+    sizes = []
+
+    def model(x, Kp):
+        sizes.append(x.shape[0])
+        return torch.ones(x.shape[0], x.shape[2], x.shape[3])
+
+    wrapper = PatchWrapper(model, patch_size=(64, 96), num_patches=7, batch_size=3)
+    wrapper.predict(torch.rand(2, 3, *SIZE), K)
+    assert sizes == [3, 3, 3, 3, 2]
+
+
+def test_dict_output_with_confidence():
+    def model(x, Kp):
+        b, _, h, w = x.shape
+        depth = torch.arange(1, b + 1, dtype=torch.float32).view(b, 1, 1).expand(b, h, w) * 5.0
+        conf = torch.ones(b, 1, h, w)
+        conf[0] = 0.0  # the first patch never counts
+        return {"depth": depth, "confidence": conf}
+
+    pred = PatchWrapper(model, patch_size=(96, 144), num_patches=3).predict(torch.rand(3, *SIZE), K)
+    left = pred.layout.patches[0]
+    x, y = int(left.footprint()[:, 0].min()) + 2, int(round(left.center[1]))
+    assert not pred.valid[y, x]  # only the zero-confidence patch reaches there
+
+
+def test_layout_cache():
+    wrapper = PatchWrapper(constant_model, patch_size=(96, 144))
+    assert wrapper.plan(SIZE, K) is wrapper.plan(SIZE, K.copy())
+    K3 = K.copy()
+    K3[0, 0] = 210.0
+    assert wrapper.plan(SIZE, K3) is not wrapper.plan(SIZE, K)
+
+
+def test_invalid_depth_raises_or_masks():
+    def bad(x, Kp):
+        d = torch.ones(x.shape[0], x.shape[2], x.shape[3])
+        d[:, :10] = float("nan")
+        d[:, 10:20] = -1.0
+        return d
+
+    with pytest.raises(ValueError, match="non-finite or non-positive"):
+        PatchWrapper(bad, patch_size=(96, 144)).predict(torch.rand(3, *SIZE), K)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pred = PatchWrapper(bad, patch_size=(96, 144), invalid_depth="mask").predict(torch.rand(3, *SIZE), K)
+    assert any("masking" in str(w.message) for w in caught)
+    assert torch.isfinite(pred.depth).all() and (pred.depth[pred.valid] > 0).all()
+
+
+def test_full_method_pads_to_stride_and_crops_back():
+    seen = {}
+
+    def model(x, Kp):
+        seen["shape"] = tuple(x.shape[-2:])
+        return torch.full((x.shape[0], x.shape[2], x.shape[3]), 4.0)
+
+    pred = PatchWrapper(model, method="full", constraints=InputConstraints(stride=32)).predict(torch.rand(3, *SIZE), K)
+    assert seen["shape"] == (128, 384)
+    assert pred.valid.all() and torch.allclose(pred.depth, torch.full(SIZE, 4.0))
+
+
+def test_bfloat16_autocast_merges_in_float32():
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 1, 3, padding=1), torch.nn.Softplus())
+    pred = PatchWrapper(lambda x: net(x) + 1.0, patch_size=(96, 144), dtype=torch.bfloat16).predict(torch.rand(3, *SIZE), K)
+    assert pred.depth.dtype == torch.float32
+
+
+# ---- bad input: ValueError / TypeError naming the argument ------------------------------------
+
+@pytest.mark.parametrize("image,match,exc", [
+    (np.zeros((*SIZE,), np.uint8), "image", ValueError),
+    (np.zeros((*SIZE, 4), np.uint8), r"\(H, W, 3\)", ValueError),
+    (torch.zeros(4, *SIZE), r"\(3, H, W\)", ValueError),
+    (torch.zeros(1, 1, 3, *SIZE), "image", ValueError),
+    ([[0, 1]], "image must be", TypeError),
+    (torch.zeros(3, *SIZE, dtype=torch.int32), "uint8 or floating", TypeError),
+    (torch.full((3, *SIZE), float("nan")), "non-finite", ValueError),
+    (torch.full((3, *SIZE), 255.0), r"\[0, 1\]", ValueError),
+])
+def test_bad_image(image, match, exc):
+    with pytest.raises(exc, match=match):
+        PatchWrapper(constant_model, patch_size=(96, 144)).predict(image, K)
+
+
+@pytest.mark.parametrize("bad_K,match", [
+    (np.eye(4), "3x3"),
+    (np.array([[np.nan, 0, 1], [0, 1, 1], [0, 0, 1]]), "finite"),
+    (np.array([[-100.0, 0, 1], [0, 100, 1], [0, 0, 1]]), "> 0"),
+    (np.array([[100.0, 5, 1], [0, 100, 1], [0, 0, 1]]), "skew"),
+    ("K", "K must be"),
+    (np.stack([K, K, K]), "3 cameras but the image batch holds 2"),
+])
+def test_bad_K(bad_K, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        PatchWrapper(constant_model, patch_size=(96, 144)).predict(torch.rand(2, 3, *SIZE), bad_K)
+
+
+def test_no_admissible_layout_for_the_image():
+    with pytest.raises(ValueError, match="no admissible footprint"):
+        PatchWrapper(constant_model, patch_size=(200, 300)).predict(torch.rand(3, *SIZE), K)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(method="tiles"), "method"),
+    (dict(weight="triangle"), "weight"),
+    (dict(rotation="roll"), "rotation"),
+    (dict(batch_size=0), "batch_size"),
+    (dict(patch_size=(100, 150), constraints=InputConstraints(stride=32)), "stride 32"),
+    (dict(method="crop", focal=300.0), "focal"),
+    (dict(invalid_depth="ignore"), "invalid_depth"),
+])
+def test_bad_settings_refused_when_built(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        PatchWrapper(constant_model, **kwargs)
+
+
+def test_model_not_callable():
+    with pytest.raises(TypeError, match="model must be callable"):
+        PatchWrapper(42)
+
+
+@pytest.mark.parametrize("out,match", [
+    (lambda b, h, w: torch.ones(b, h + 1, w), "model depth must be"),
+    (lambda b, h, w: torch.ones(b, 2, h, w), "model depth must be"),
+    (lambda b, h, w: np.ones((b, h, w)), "must return a tensor"),
+    (lambda b, h, w: {"disparity": torch.ones(b, h, w)}, "without 'depth'"),
+])
+def test_bad_model_output(out, match):
+    def model(x, Kp):
+        return out(x.shape[0], x.shape[2], x.shape[3])
+
+    with pytest.raises((ValueError, TypeError), match=match):
+        PatchWrapper(model, patch_size=(96, 144)).predict(torch.rand(3, *SIZE), K)
