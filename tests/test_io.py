@@ -1,0 +1,37 @@
+"""Atomic writes: an interrupted write leaves the previous file whole and no temporary behind."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from patchwrap.io import atomic_write, colorize_depth, write_json, write_npy
+
+
+def test_interrupted_write_keeps_the_old_file(tmp_path):
+    target = tmp_path / "result.json"
+    write_json(target, {"ok": 1})
+
+    def broken(tmp):
+        with open(tmp, "w") as fh:
+            fh.write('{"half": ')
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(target, broken)
+    assert target.read_text().strip().startswith('{\n  "ok": 1')
+    assert [p.name for p in tmp_path.iterdir()] == ["result.json"]
+
+
+def test_write_npy_round_trip(tmp_path):
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    write_npy(tmp_path / "sub" / "a.npy", a)
+    assert np.array_equal(np.load(tmp_path / "sub" / "a.npy"), a)
+
+
+def test_colorize_depth_black_where_invalid():
+    depth = np.linspace(1, 50, 200, dtype=np.float32).reshape(10, 20)
+    valid = depth < 30
+    rgb = colorize_depth(depth, valid)
+    assert rgb.shape == (10, 20, 3) and rgb.dtype == np.uint8
+    assert (rgb[~valid] == 0).all() and rgb[valid].max() > 0
