@@ -142,9 +142,8 @@ def make_patch(
     x0 = int(math.floor(center[0] - (w - 1) / 2 + 0.5))
     y0 = int(math.floor(center[1] - (h - 1) / 2 + 0.5))
     K_patch = Intrinsics.from_matrix(K_image).cropped(x0, y0).numpy()
-    R = np.eye(3)
-    return PatchCamera((x0 + (w - 1) / 2, y0 + (h - 1) / 2), (h, w), K_patch, R,
-                       homography_image_to_patch(K_patch, R, K_image), crop_offset=(x0, y0))
+    H = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])  # = K_patch K_image^-1, exactly
+    return PatchCamera((x0 + (w - 1) / 2, y0 + (h - 1) / 2), (h, w), K_patch, np.eye(3), H, crop_offset=(x0, y0))
 
 
 def coverage_mask(layout: PatchLayout, step: int = 1) -> np.ndarray:
