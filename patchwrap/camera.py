@@ -82,8 +82,11 @@ class Intrinsics:
         """
         sy = sx if sy is None else sy
         for name, s in (("sx", sx), ("sy", sy)):
-            if not (isinstance(s, (int, float)) and math.isfinite(s) and s > 0):
+            if isinstance(s, bool) or not isinstance(s, (int, float, np.floating, np.integer)):
+                raise TypeError(f"{name} must be a real number, got {type(s).__name__}")
+            if not (math.isfinite(s) and s > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {s!r}")
+        sx, sy = float(sx), float(sy)
         return Intrinsics(sx * self.fx, sy * self.fy, sx * (self.cx + 0.5) - 0.5, sy * (self.cy + 0.5) - 0.5)
 
     def cropped(self, x0: int, y0: int) -> Intrinsics:

@@ -139,6 +139,10 @@ def test_transform_arguments_are_checked():
             intr.scaled(bad)
         with pytest.raises(ValueError):
             intr.scaled(1.0, bad)
+    for bad in (True, "2", None):
+        with pytest.raises(TypeError):
+            intr.scaled(bad)
+    assert intr.scaled(np.float32(0.5)).fx == pytest.approx(intr.fx / 2)
     for bad in (1.5, "3", None, True):
         with pytest.raises(TypeError):
             intr.cropped(bad, 0)
@@ -274,7 +278,7 @@ def test_scaled_round_trip(intr, sx, sy):
 @settings(max_examples=200, deadline=None)
 @given(intrinsics_st, st.floats(min_value=0.05, max_value=20.0), st.floats(min_value=0.05, max_value=20.0))
 def test_scaled_composes(intr, a, b):
-    """Resizing twice is one resize by the product (the -0.5/+0.5 offsets cancel only for the right formula)."""
+    """Resizing twice is one resize by the product (pixel-centre offsets must cancel between the two)."""
     _close(intr.scaled(a).scaled(b), intr.scaled(a * b), tol=1e-9)
 
 
