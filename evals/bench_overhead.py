@@ -26,14 +26,14 @@ import pstats
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 import patchwrap
 from patchwrap import PatchLayout, PatchWrapper, extract_patches
@@ -68,7 +68,7 @@ class ResNet50Depth(nn.Module):
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
 
-    def forward(self, images: torch.Tensor, K: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
         feats = self.encoder((images - self.mean) / self.std)
         lats = [conv(f) for conv, f in zip(self.lateral, feats)]
         p = lats[-1]
@@ -105,7 +105,7 @@ def load_image() -> tuple[np.ndarray, np.ndarray, str]:
     return rng.integers(0, 256, (*IMAGE_SIZE, 3), dtype=np.uint8), KITTI_K, "random uint8 image (KITTI frame absent)"
 
 
-def _read_rgb(path: Path) -> Optional[np.ndarray]:
+def _read_rgb(path: Path) -> np.ndarray | None:
     try:
         import cv2
 
@@ -118,7 +118,7 @@ def _read_rgb(path: Path) -> Optional[np.ndarray]:
         from PIL import Image
 
         return np.asarray(Image.open(path).convert("RGB"))
-    except Exception:
+    except (ImportError, OSError, ValueError):
         return None
 
 
@@ -136,9 +136,6 @@ class Timer:
         fn()
         self.sync()
         return time.perf_counter() - t0
-
-    def median(self, fn: Callable[[], object], repeats: int) -> float:
-        return statistics.median(self.once(fn) for _ in range(repeats))
 
 
 def device_name(device: torch.device) -> str:
@@ -184,7 +181,7 @@ def main(argv=None) -> int:
     image, K, source = load_image()
     H, W = image.shape[:2]
     model = ResNet50Depth().to(device).eval()
-    wrapper_kw = dict(batch_size=args.batch_size, dtype=None if amp_dtype is None else args.dtype)
+    wrapper_kw = {"batch_size": args.batch_size, "dtype": None if amp_dtype is None else args.dtype}
 
     def autocast():
         return torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else nullcontext()
@@ -196,8 +193,8 @@ def main(argv=None) -> int:
         specs.append(("(2) warp 352x352", {"patch_size": (352, 352)}, "patch_size=(352, 352), padding=0"))
     except ValueError as exc:
         specs.append(("(2) warp 352x352", {"patch_size": (352, 352), "padding": 0.1},
-                      f"patch_size=(352, 352): no admissible layout at padding=0 ({exc.args[0][:60]}...), "
-                      "so padding=0.1"))
+                      (f"patch_size=(352, 352): no admissible layout at padding=0 ({exc.args[0][:60]}...), "
+                       "so padding=0.1")))
     specs.append(("(3) 9 x 300x300", {"patch_size": (300, 300), "num_patches": 9},
                   "patch_size=(300, 300), num_patches=9"))
 
@@ -209,7 +206,8 @@ def main(argv=None) -> int:
         plan_s = time.perf_counter() - t0
         instant = PatchWrapper(instant_model, **kw, **wrapper_kw)
         instant.plan((H, W), K)
-        cases.append(dict(label=label, note=note, wrapper=wrapper, instant=instant, layout=layout, plan_s=plan_s))
+        cases.append({"label": label, "note": note, "wrapper": wrapper, "instant": instant, "layout": layout,
+                      "plan_s": plan_s})
 
     img_t = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div(255.0).to(device)
 
@@ -238,12 +236,25 @@ def main(argv=None) -> int:
                      (f"b{i}", lambda w=case["wrapper"]: w.predict(image, K)),
                      (f"d{i}", lambda w=case["instant"]: w.predict(image, K))]
 
-    # warm-up (one call each), then as many repeats as the budget allows
-    warm = {name: timer.once(fn) for name, fn in measures}
-    per_rep = sum(warm.values())
-    left = args.budget_s - (time.perf_counter() - t_start) - (15.0 if args.profile else 0.0)
-    repeats = max(1, min(args.repeats, int(left / per_rep))) if per_rep > 0 else args.repeats
-    times = {name: timer.median(fn, repeats) for name, fn in measures}
+    # warm-up (one call each), then rounds of every measurement in turn (round-robin, so that a drift
+    # of the machine's speed hits all of them alike) while the budget allows
+    for _, fn in measures:
+        timer.once(fn)
+    deadline = t_start + args.budget_s - (20.0 if args.profile else 0.0)
+    samples: dict[str, list[float]] = {name: [] for name, _ in measures}
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    last_round = 0.0
+    for r in range(args.repeats):
+        if r >= 1 and time.perf_counter() + last_round > deadline:
+            break
+        t0 = time.perf_counter()
+        for name, fn in measures:
+            samples[name].append(timer.once(fn))
+        last_round = time.perf_counter() - t0
+    timed_wall, timed_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    repeats = len(samples["c"])
+    times = {name: statistics.median(v) for name, v in samples.items()}
+    spread = {name: (max(v) - min(v)) / statistics.median(v) for name, v in samples.items()}
 
     # sanity: the wrapper's output is a full-size depth map
     pred = cases[0]["wrapper"].predict(image, K)
@@ -255,7 +266,7 @@ def main(argv=None) -> int:
     print(f"device: {device_name(device)}; torch {torch.__version__}; timm {_timm_version()}; "
           f"patchwrap {patchwrap.__version__}; python {platform.python_version()}")
     print(f"threads: {torch.get_num_threads()}; batch size: {args.batch_size}; dtype: {args.dtype}"
-          f"{'' if amp_dtype is None else ' (autocast)'}; repeats: {repeats} (median, after 1 warm-up)"
+          f"{'' if amp_dtype is None else ' (autocast)'}; repeats: {repeats} (median, after 1 warm-up, round-robin)"
           + (f" -- reduced from {args.repeats} to fit --budget-s {args.budget_s:g}" if repeats < args.repeats else ""))
     print(f"image: {source}, {H}x{W}; K fx={K[0, 0]:.4f} fy={K[1, 1]:.4f} cx={K[0, 2]:.4f} cy={K[1, 2]:.4f}")
     print("model: timm resnet50 (pretrained=False, features_only, out_indices=(1,2,3,4)) + 1x1 laterals to 64 ch, "
@@ -283,8 +294,13 @@ def main(argv=None) -> int:
               f"{1000 * d:>8.1f} {b / a:>6.2f} {b / c:>6.2f} {d / b:>6.2f}")
     print(f"{'full image':<18} {1:>7} {H32 * W32:>9} {'':>9} {'':>9} {1000 * c:>9.1f}")
     print()
-    print(f"b/a: wrapper vs the model alone on the same patches; b/c: pipeline vs one full-image pass "
-          f"(paper: ~1.14); d/b: share of (b) spent outside the model. Total run {time.perf_counter() - t_start:.0f} s.")
+    print("b/a: wrapper vs the model alone on the same patches; b/c: pipeline vs one full-image pass "
+          "(paper: ~1.14); d/b: share of (b) spent outside the model.")
+    worst = max(spread, key=spread.get)
+    print(f"timed rounds: wall {timed_wall:.1f} s, process CPU {timed_cpu:.1f} s "
+          f"({100 * timed_cpu / (timed_wall * torch.get_num_threads()):.0f}% of {torch.get_num_threads()} threads x wall); "
+          f"largest (max-min)/median over repeats: {100 * spread[worst]:.0f}% ({_pretty(worst, cases)}); "
+          f"total run {time.perf_counter() - t_start:.0f} s")
 
     if args.profile:
         for case in cases:
@@ -301,6 +317,11 @@ def main(argv=None) -> int:
                   f"top {args.profile_top} by cumulative time:")
             print(_trim_pstats(out.getvalue()))
     return 0
+
+
+def _pretty(name: str, cases: list[dict]) -> str:
+    """'b1' -> '(b) of (2) warp 352x352'; 'c' -> '(c)'."""
+    return f"({name[0]})" if len(name) == 1 else f"({name[0]}) of {cases[int(name[1:])]['label']}"
 
 
 def _timm_version() -> str:
