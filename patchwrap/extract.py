@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from .geometry import pixel_grid
 from .layout import PatchCamera, PatchLayout
 
-__all__ = ["extract_patches", "extract_depth", "patch_valid_mask", "DepthPatches", "SPARSE_DENSITY"]
+__all__ = ["extract_patches", "extract_patch_batch", "PatchBatch", "extract_depth", "patch_valid_mask", "DepthPatches", "SPARSE_DENSITY"]
 
 #: ``sparse="auto"`` treats a depth map with fewer valid pixels than this fraction as sparse (LiDAR).
 SPARSE_DENSITY = 0.5
@@ -73,6 +73,15 @@ def _check_layouts(images: torch.Tensor, layouts: Sequence[PatchLayout]) -> None
             raise ValueError(f"image {i} is {tuple(images.shape[-2:])} but its layout was planned for {lay.image_size}")
 
 
+class PatchBatch(NamedTuple):
+    """Patches of several images: ``patches`` (sum N, C, h, w), ``image_index`` (sum N,) and
+    ``valid`` (sum N, h, w), False where a patch pixel lies outside its image."""
+
+    patches: torch.Tensor
+    image_index: torch.Tensor
+    valid: torch.Tensor
+
+
 def extract_patches(
     images: torch.Tensor, layout: Union[PatchLayout, Sequence[PatchLayout]], *, fill: Union[float, Sequence[float]] = 0.0,
 ) -> Union[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
@@ -81,53 +90,64 @@ def extract_patches(
     For a batch (B, 3, H, W) with a list of B layouts (K and N may differ per image) returns the flat
     (sum N, 3, h, w) tensor and the (sum N,) index of each patch's image. Warp patches are sampled
     bilinearly in one ``grid_sample`` call for the whole batch; crop patches are plain slices
-    (bit-exact). Patch pixels outside the image are set to ``fill`` (a value or RGB).
+    (bit-exact). Patch pixels outside the image are set to ``fill`` (a value or RGB). uint8 images
+    give uint8 patches (warps rounded).
     """
     single = isinstance(layout, PatchLayout)
     if single:
         if not isinstance(images, torch.Tensor) or images.ndim != 3:
             raise ValueError("images must be a (3, H, W) tensor when one PatchLayout is given")
-        images = images.unsqueeze(0)
-        layouts = [layout]
-    else:
-        layouts = list(layout)
+        batch = extract_patch_batch(images.unsqueeze(0), [layout], fill=fill)
+        return batch.patches
+    batch = extract_patch_batch(images, list(layout), fill=fill)
+    return batch.patches, batch.image_index
+
+
+def extract_patch_batch(
+    images: torch.Tensor, layouts: Sequence[PatchLayout], *, fill: Union[float, Sequence[float]] = 0.0,
+) -> PatchBatch:
+    """``extract_patches`` for (B, 3, H, W) and B layouts, with the validity of every patch pixel."""
     _check_layouts(images, layouts)
     B, C, H_img, W_img = images.shape
     h, w = layouts[0].patch_size
     counts = [len(lay) for lay in layouts]
-    index = torch.repeat_interleave(torch.arange(B, device=images.device), torch.tensor(counts, device=images.device))
-    fill_t = torch.as_tensor(fill, dtype=images.dtype, device=images.device).reshape(-1, 1, 1)
+    device = images.device
+    index = torch.repeat_interleave(torch.arange(B, device=device), torch.tensor(counts, device=device))
+    work = images.dtype if images.is_floating_point() else torch.float32
+    fill_t = torch.as_tensor(fill, dtype=work, device=device).reshape(-1, 1, 1)
     if fill_t.numel() not in (1, C):
         raise ValueError(f"fill must be a value or one per channel ({C}), got {fill!r}")
     if all(lay.patches[0].is_crop for lay in layouts):
-        out = fill_t.expand(C, h, w).repeat(sum(counts), 1, 1, 1)
+        out = fill_t.to(images.dtype).expand(C, h, w).repeat(sum(counts), 1, 1, 1)
+        valid = torch.zeros((sum(counts), h, w), dtype=torch.bool, device=device)
         k = 0
         for b, lay in enumerate(layouts):
             for p in lay.patches:
                 (ys, xs), (pys, pxs) = _crop_overlap(p, (H_img, W_img))
                 out[k, :, pys, pxs] = images[b, :, ys, xs]
+                valid[k, pys, pxs] = True
                 k += 1
-        return out if single else (out, index)
+        return PatchBatch(out, index, valid)
     n_max = max(counts)
-    grids = torch.full((B, n_max, h, w, 2), -4.0, dtype=images.dtype if images.is_floating_point() else torch.float32,
-                       device=images.device)
-    valid = torch.zeros((B, n_max, h, w), dtype=torch.bool, device=images.device)
+    grids = torch.full((B, n_max, h, w, 2), -4.0, dtype=work, device=device)
+    valid = torch.zeros((B, n_max, h, w), dtype=torch.bool, device=device)
     for b, lay in enumerate(layouts):
-        xy, s = _source_points(lay, images.device, grids.dtype)
+        xy, s = _source_points(lay, device, work)
         x, y = xy[..., 0], xy[..., 1]
         ok = (s > 0) & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
-        gx = (2 * x + 1) / W_img - 1
-        gy = (2 * y + 1) / H_img - 1
-        grids[b, : len(lay)] = torch.where(ok.unsqueeze(-1), torch.stack((gx, gy), -1), torch.full_like(xy, -4.0))
+        grids[b, : len(lay), ..., 0] = torch.where(ok, (2 * x + 1) / W_img - 1, -4.0)
+        grids[b, : len(lay), ..., 1] = torch.where(ok, (2 * y + 1) / H_img - 1, -4.0)
         valid[b, : len(lay)] = ok
-    src = images if images.is_floating_point() else images.float()
-    sampled = F.grid_sample(src, grids.reshape(B, n_max * h, w, 2), mode="bilinear", padding_mode="border",
-                            align_corners=False)
+    sampled = F.grid_sample(images.to(work), grids.reshape(B, n_max * h, w, 2), mode="bilinear",
+                            padding_mode="border", align_corners=False)
     sampled = sampled.reshape(B, C, n_max, h, w).permute(0, 2, 1, 3, 4)
-    sampled = torch.where(valid.unsqueeze(2), sampled, fill_t.to(sampled.dtype))
-    keep = torch.cat([torch.arange(n, device=images.device) + b * n_max for b, n in enumerate(counts)])
+    keep = torch.cat([torch.arange(n, device=device) + b * n_max for b, n in enumerate(counts)])
     patches = sampled.reshape(B * n_max, C, h, w)[keep]
-    return patches if single else (patches, index)
+    valid = valid.reshape(B * n_max, h, w)[keep]
+    patches = torch.where(valid.unsqueeze(1), patches, fill_t)
+    if images.dtype == torch.uint8:
+        patches = patches.round().clamp(0, 255).to(torch.uint8)
+    return PatchBatch(patches, index, valid)
 
 
 class DepthPatches(NamedTuple):

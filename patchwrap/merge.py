@@ -98,46 +98,55 @@ def merge_patches(
     z_ref = torch.zeros_like(s0)
     count = torch.zeros((H_img, W_img), dtype=torch.int32, device=device)
     depths = patch_depths.to(acc)
+    depths = torch.where(torch.isfinite(depths) & (depths > 0), depths, 0.0).reshape(N, -1)
+    if confidence is not None:
+        conf = confidence.to(device=device, dtype=acc)
+        conf = torch.where(torch.isfinite(conf) & (conf > 0), conf, 0.0).reshape(N, -1)
+    cu, cv, inv_norm = (w - 1) / 2, (h - 1) / 2, 1.0 / (w + h)
     for i, p in enumerate(layout.patches):
         x0, x1, y0, y1 = footprint_box(p.H, (h, w), (H_img, W_img))
         if x1 <= x0 or y1 <= y0:
             continue
-        ys = torch.arange(y0, y1, dtype=torch.float64, device=device)
+        # patch coordinates in float64: at the far edges of wide patches the log-weight is about
+        # -200 and float32 coordinates would shift the weights between patches by 1e-4
         xs = torch.arange(x0, x1, dtype=torch.float64, device=device)
-        Hm = torch.as_tensor(p.H, dtype=torch.float64, device=device)
-        qz = Hm[2, 0] * xs[None, :] + Hm[2, 1] * ys[:, None] + Hm[2, 2]
-        u = ((Hm[0, 0] * xs[None, :] + Hm[0, 1] * ys[:, None] + Hm[0, 2]) / qz).to(acc)
-        v = ((Hm[1, 0] * xs[None, :] + Hm[1, 1] * ys[:, None] + Hm[1, 2]) / qz).to(acc)
-        r_z = qz.to(acc)
+        ys = torch.arange(y0, y1, dtype=torch.float64, device=device)[:, None]
+        Hm = p.H
+        r_z = Hm[2, 0] * xs + (Hm[2, 1] * ys + Hm[2, 2])
+        inv = 1.0 / r_z
+        u = (Hm[0, 0] * xs + (Hm[0, 1] * ys + Hm[0, 2])) * inv
+        v = (Hm[1, 0] * xs + (Hm[1, 1] * ys + Hm[1, 2])) * inv
         ok = (r_z > 0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-        iu = torch.floor(u + 0.5).clamp_(0, w - 1).long()
-        iv = torch.floor(v + 0.5).clamp_(0, h - 1).long()
-        zp = depths[i][iv, iu]
-        ok &= torch.isfinite(zp) & (zp > 0)
-        lw = _log_weight(weight, u, v, h, w)
+        flat = (torch.floor(v + 0.5).clamp_(0, h - 1) * w + torch.floor(u + 0.5).clamp_(0, w - 1)).long()
+        zp = depths[i][flat]
+        ok &= zp > 0
+        if weight == "gaussian":
+            lw = (((u - cu) ** 2 + (v - cv) ** 2) * -inv_norm).to(acc)
+        else:
+            lw = _log_weight(weight, u, v, h, w).to(acc)
+        inv = inv.to(acc)
         if confidence is not None:
-            c = confidence[i].to(acc)[iv, iu]
-            ok &= torch.isfinite(c) & (c > 0)
-            lw = lw + torch.log(torch.where(c > 0, c, torch.ones_like(c)))
+            c = conf[i][flat]
+            ok &= c > 0
+            lw = lw + torch.log(c.clamp_min(torch.finfo(acc).tiny))
         ok &= torch.isfinite(lw)
-        if not bool(ok.any()):
-            continue
-        z = torch.where(ok, zp / torch.where(ok, r_z, torch.ones_like(r_z)), torch.zeros_like(zp))
-        lw = torch.where(ok, lw, torch.full_like(lw, -math.inf))
+        lw = lw.masked_fill(~ok, -math.inf)
         box = (slice(y0, y1), slice(x0, x1))
-        m_old = m[box]
-        m_new = torch.maximum(m_old, lw)
-        first = ok & (count[box] == 0)
-        scale = torch.where(torch.isfinite(m_old), torch.exp(m_old - m_new), torch.zeros_like(m_old))
-        e = torch.where(ok, torch.exp(lw - m_new), torch.zeros_like(lw))
-        ref = torch.where(first, z, z_ref[box])
-        d = torch.where(ok, z - ref, torch.zeros_like(z))
-        s0[box] = s0[box] * scale + e
-        s1[box] = s1[box] * scale + e * d
-        s2[box] = s2[box] * scale + e * d * d
-        m[box] = m_new
-        z_ref[box] = ref
-        count[box] += ok.to(torch.int32)
+        m_box, c_box, ref_box = m[box], count[box], z_ref[box]
+        m_new = torch.maximum(m_box, lw)
+        m_safe = torch.where(torch.isfinite(m_new), m_new, 0.0)
+        scale = torch.exp(m_box - m_safe)
+        e = torch.exp(lw - m_safe)
+        z = torch.where(ok, zp * inv, ref_box)
+        ref = torch.where(ok & (c_box == 0), z, ref_box)
+        d = z - ref
+        ed = e * d
+        s0[box].mul_(scale).add_(e)
+        s1[box].mul_(scale).add_(ed)
+        s2[box].mul_(scale).add_(ed * d)
+        m_box.copy_(m_new)
+        ref_box.copy_(ref)
+        c_box.add_(ok.to(torch.int32))
     valid = count > 0
     safe = torch.where(valid, s0, torch.ones_like(s0))
     mean_d = s1 / safe

@@ -51,10 +51,10 @@ class InputTransform:
         K[:, 1, 2] = sy * (K_patch[:, 1, 2] + 0.5) - 0.5 + self.pad[0]
         return K
 
-    def images(self, patches: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """Patches (b, 3, h, w) -> network input (b, 3, H_in, W_in); invalid pixels get the pad value."""
+    def images(self, patches: torch.Tensor) -> torch.Tensor:
+        """Patches (b, 3, h, w) -> network input (b, 3, H_in, W_in), padding with the pad value."""
         fill = torch.tensor(self.pad_value, dtype=patches.dtype, device=patches.device).view(1, 3, 1, 1)
-        x = torch.where(valid.unsqueeze(1), patches, fill)
+        x = patches
         if self.resized != self.patch_size:
             down = self.resized[0] < self.patch_size[0]
             x = F.interpolate(x, size=self.resized, mode="bilinear", align_corners=False, antialias=down)

@@ -17,7 +17,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .constraints import InputConstraints
-from .extract import extract_patches, patch_valid_mask
+from .extract import extract_patch_batch
 from .geometry import Rotation
 from .layout import Method, PatchLayout, plan_layout
 from .merge import MergedDepth, Weight, merge_patches
@@ -131,15 +131,14 @@ def predict_patches(
     amp_dtype = {"float16": torch.float16, "bfloat16": torch.bfloat16}.get(settings.dtype or "float32")
     for size, members in groups.items():
         lays = [layouts[b] for b in members]
-        patches, index = extract_patches(images[members].to(device), lays, fill=constraints.pad_value)
-        valid = torch.cat([patch_valid_mask(lay, device) for lay in lays])
+        patches, _, valid = extract_patch_batch(images[members].to(device), lays, fill=constraints.pad_value)
         K_patch = torch.cat([lay.K_patches(dtype=torch.float32, device=device) for lay in lays])
         tf = plan_model_input(size, constraints)
         depth_out = torch.empty((len(patches), *size), dtype=torch.float32, device=device)
         conf_out: Optional[torch.Tensor] = None
         for s in range(0, len(patches), settings.batch_size):
             sl = slice(s, s + settings.batch_size)
-            x = tf.images(patches[sl], valid[sl])
+            x = tf.images(patches[sl])
             K_in = tf.intrinsics(K_patch[sl])
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
                 out = model(x, K_in)
