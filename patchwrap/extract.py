@@ -7,7 +7,8 @@ lies inside [-0.5, W - 0.5] x [-0.5, H - 0.5] and in front of the image camera.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence, Union
+from collections.abc import Sequence
+from typing import NamedTuple, Union
 
 import numpy as np
 import torch
@@ -16,7 +17,15 @@ import torch.nn.functional as F
 from .geometry import pixel_grid
 from .layout import PatchCamera, PatchLayout
 
-__all__ = ["extract_patches", "extract_patch_batch", "PatchBatch", "extract_depth", "patch_valid_mask", "DepthPatches", "SPARSE_DENSITY"]
+__all__ = [
+    "extract_patches",
+    "extract_patch_batch",
+    "PatchBatch",
+    "extract_depth",
+    "patch_valid_mask",
+    "DepthPatches",
+    "SPARSE_DENSITY",
+]
 
 #: ``sparse="auto"`` treats a depth map with fewer valid pixels than this fraction as sparse (LiDAR).
 SPARSE_DENSITY = 0.5

@@ -145,7 +145,9 @@ def footprint(H_image_to_patch: np.ndarray, size: tuple[int, int]) -> tuple[np.n
         return q[:, :2] / q[:, 2:3], in_front
 
 
-def fraction_outside(H_image_to_patch: np.ndarray, size: tuple[int, int], image_size: tuple[int, int], samples: int = 48) -> float:
+def fraction_outside(
+    H_image_to_patch: np.ndarray, size: tuple[int, int], image_size: tuple[int, int], samples: int = 48
+) -> float:
     """Fraction of an (h, w) patch whose pixels fall outside an (H, W) image (or behind its camera).
 
     Estimated on a regular ``samples`` x ``samples`` grid of patch points (cell centres).

@@ -7,8 +7,9 @@ K, R, H float64 3x3 with R = R_patch_from_image and H = K_patch R K_image^-1 (im
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Iterator, Literal, Optional, Sequence
+from typing import Literal, Optional
 
 import cv2
 import numpy as np
@@ -22,8 +23,6 @@ from .geometry import (
     patch_corners,
     patch_intrinsics,
     rotation_toward,
-    rotation_x,
-    rotation_y,
 )
 
 __all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "coverage_mask", "enclosed_holes"]

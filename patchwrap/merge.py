@@ -7,10 +7,10 @@ are merged in the log domain (running max per pixel), so the narrow Gaussian nev
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable, Literal, Optional, Union
-
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, Optional, Union
 
 import numpy as np
 import torch

@@ -60,15 +60,15 @@ class InputTransform:
             x = F.interpolate(x, size=self.resized, mode="bilinear", align_corners=False, antialias=down)
         if self.input_size != self.resized:
             out = fill.expand(x.shape[0], 3, *self.input_size).clone()
-            t, l = self.pad
-            out[:, :, t : t + self.resized[0], l : l + self.resized[1]] = x
+            top, left = self.pad
+            out[:, :, top : top + self.resized[0], left : left + self.resized[1]] = x
             x = out
         return x
 
     def output(self, y: torch.Tensor, K_in: torch.Tensor, *, is_depth: bool) -> torch.Tensor:
         """Network output (b, H_in, W_in) -> patch map (b, h, w); depth rescaled if canonical."""
-        t, l = self.pad
-        y = y[:, t : t + self.resized[0], l : l + self.resized[1]]
+        top, left = self.pad
+        y = y[:, top : top + self.resized[0], left : left + self.resized[1]]
         if self.resized != self.patch_size:
             mode = "bilinear" if is_depth else "nearest-exact"
             kw = {"align_corners": False} if mode == "bilinear" else {}

@@ -334,7 +334,8 @@ def test_print_sparse_statistics_table():
             n = st["in_patch"]
             rows.append((name, method, st["layout"], n, 100 * st["kept"] / n, 100 * st["collided"] / n,
                          100 * st["inv_kept"] / n, 100 * st["inv_dup"] / n))
-    head = f"{'dataset':<13}{'method':<13}{'layout (last frame)':<24}{'points':>9}{'kept%':>8}{'collid%':>9}{'inv-kept%':>11}{'inv-dup%':>10}"
+    head = (f"{'dataset':<13}{'method':<13}{'layout (last frame)':<24}{'points':>9}{'kept%':>8}{'collid%':>9}"
+            f"{'inv-kept%':>11}{'inv-dup%':>10}")
     lines = [head, "-" * len(head)]
     lines += [f"{a:<13}{b:<13}{c:<24}{n:>9d}{k:>8.2f}{col:>9.2f}{inv:>11.2f}{dup:>10.2f}"
               for a, b, c, n, k, col, inv, dup in rows]

@@ -32,7 +32,7 @@ PATCH = (300, 450)
 # data
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _kitti_frames() -> tuple[tuple[np.ndarray, np.ndarray], ...]:
     manifest = KITTI_DIR / "manifest.json"
     if not manifest.exists():
@@ -55,7 +55,7 @@ def to_tensor(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(img).permute(2, 0, 1).contiguous()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def synthetic(H: int = 375, W: int = 1242) -> np.ndarray:
     """A smooth, non-symmetric colour image, (H, W, 3) float32 in [0.1, 0.9]."""
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
@@ -70,14 +70,14 @@ def synthetic(H: int = 375, W: int = 1242) -> np.ndarray:
     return img.astype(np.float32)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def smooth_depth(H: int = 375, W: int = 1242) -> torch.Tensor:
     """A smooth, non-symmetric z-depth map in metres, (H, W) float32."""
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
     return torch.from_numpy((4.0 + 30.0 * (yy / H) ** 2 + 2.0 * np.sin(xx / 80.0) + 0.003 * xx).astype(np.float32))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def layout(name: str) -> PatchLayout:
     img, K = kitti(0)
     size = img.shape[:2]

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from patchwrap import make_patch
 from patchwrap.geometry import depth_ratio, rotation_toward
-
-import torch
 
 focal = st.floats(100.0, 2000.0)
 side = st.integers(8, 800)
