@@ -20,11 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import require_data
 
 from patchwrap.extract import SPARSE_DENSITY, extract_depth
 from patchwrap.layout import PatchLayout, make_patch, plan_layout
-
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 SPARSE_SETS = ("kitti_raw", "kitti_object", "nuscenes")
 WARP_METHODS = ("warp_default", "warp_size", "warp_focal")
@@ -32,10 +31,7 @@ METHODS = WARP_METHODS + ("crop",)
 
 
 def _need_data(name: str) -> Path:
-    folder = DATA / name
-    if not (folder / "manifest.json").is_file():
-        pytest.skip(f"real data folder {folder} is missing")
-    return folder
+    return require_data(name)
 
 
 @functools.cache

@@ -11,12 +11,12 @@ from __future__ import annotations
 import functools
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
+from conftest import require_data
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -24,7 +24,6 @@ from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, m
 from patchwrap.geometry import homography_image_to_patch, rotation_toward
 from patchwrap.layout import PatchCamera
 
-KITTI_DIR = Path("/work/shared/data/kitti_raw")
 PATCH = (300, 450)
 
 
@@ -34,12 +33,11 @@ PATCH = (300, 450)
 
 @functools.cache
 def _kitti_frames() -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-    manifest = KITTI_DIR / "manifest.json"
-    if not manifest.exists():
-        pytest.skip(f"KITTI frames not found under {KITTI_DIR}")
+    kitti_dir = require_data("kitti_raw")
+    manifest = kitti_dir / "manifest.json"
     out = []
     for entry in json.loads(manifest.read_text()):
-        bgr = cv2.imread(str(KITTI_DIR / entry["image"]), cv2.IMREAD_COLOR)
+        bgr = cv2.imread(str(kitti_dir / entry["image"]), cv2.IMREAD_COLOR)
         assert bgr is not None, entry["image"]
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
         out.append((np.ascontiguousarray(rgb), np.array(entry["K"], dtype=np.float64)))
