@@ -38,7 +38,7 @@ from torch import nn
 import patchwrap
 from patchwrap import PatchLayout, PatchWrapper, extract_patches
 
-KITTI_DIR = Path("/work/shared/data/kitti_raw")
+KITTI_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_raw"
 KITTI_FRAME = "rgb/0000000005.png"
 IMAGE_SIZE = (375, 1242)
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])

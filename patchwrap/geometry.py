@@ -8,7 +8,6 @@ per-pixel work takes torch tensors of any float dtype. Depth is z-depth in metre
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import numpy as np
@@ -18,6 +17,7 @@ __all__ = [
     "Rotation",
     "patch_intrinsics",
     "rotation_toward",
+    "rotations_toward",
     "homography_image_to_patch",
     "apply_homography",
     "pixel_grid",
@@ -35,14 +35,12 @@ Rotation = Literal["upright", "paper"]
 
 def rotation_x(angle: float) -> np.ndarray:
     """Rotation about the x axis in the sign convention of the seed paper's eq. 10."""
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    return _rotations_x(np.array([angle], dtype=np.float64))[0]
 
 
 def rotation_y(angle: float) -> np.ndarray:
     """Rotation about the y axis in the sign convention of the seed paper's eq. 10."""
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+    return _rotations_y(np.array([angle], dtype=np.float64))[0]
 
 
 def patch_intrinsics(size: tuple[int, int], focal: float) -> np.ndarray:
@@ -63,13 +61,36 @@ def rotation_toward(K_image: np.ndarray, center: tuple[float, float], rotation: 
     R = R_y(theta_x) R_x(theta_y), theta_y = atan(d_y), theta_x = atan(d_x / sqrt(1 + d_y^2)).
     Both give R d parallel to +z and det R = 1.
     """
-    d = np.linalg.solve(np.asarray(K_image, dtype=np.float64), np.array([center[0], center[1], 1.0]))
-    dx, dy = d[0] / d[2], d[1] / d[2]
+    return rotations_toward(K_image, np.array([center], dtype=np.float64), rotation)[0]
+
+
+def rotations_toward(K_image: np.ndarray, centers: np.ndarray, rotation: Rotation = "upright") -> np.ndarray:
+    """``rotation_toward`` for M centres (M, 2) at once: (M, 3, 3)."""
+    K_image = np.asarray(K_image, dtype=np.float64)
+    centers = np.asarray(centers, dtype=np.float64)
+    dx = (centers[:, 0] - K_image[0, 2]) / K_image[0, 0]
+    dy = (centers[:, 1] - K_image[1, 2]) / K_image[1, 1]
     if rotation == "upright":
-        return rotation_x(math.atan(dy / math.sqrt(1.0 + dx * dx))) @ rotation_y(math.atan(dx))
+        return _rotations_x(np.arctan(dy / np.sqrt(1 + dx * dx))) @ _rotations_y(np.arctan(dx))
     if rotation == "paper":
-        return rotation_y(math.atan(dx / math.sqrt(1.0 + dy * dy))) @ rotation_x(math.atan(dy))
+        return _rotations_y(np.arctan(dx / np.sqrt(1 + dy * dy))) @ _rotations_x(np.arctan(dy))
     raise ValueError(f"rotation must be 'upright' or 'paper', got {rotation!r}")
+
+
+def _rotations_x(angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    R[:, 0, 0] = 1.0
+    R[:, 1, 1], R[:, 1, 2], R[:, 2, 1], R[:, 2, 2] = c, -s, s, c
+    return R
+
+
+def _rotations_y(angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    R[:, 1, 1] = 1.0
+    R[:, 0, 0], R[:, 0, 2], R[:, 2, 0], R[:, 2, 2] = c, -s, s, c
+    return R
 
 
 def homography_image_to_patch(K_patch: np.ndarray, R_patch_from_image: np.ndarray, K_image: np.ndarray) -> np.ndarray:

@@ -23,6 +23,7 @@ from .geometry import (
     patch_corners,
     patch_intrinsics,
     rotation_toward,
+    rotations_toward,
 )
 
 __all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "coverage_mask", "enclosed_holes"]
@@ -179,30 +180,6 @@ class _Shape:
     rotation: Rotation
 
 
-def _rotations(K_image: np.ndarray, centers: np.ndarray, rotation: Rotation) -> np.ndarray:
-    d = (centers - K_image[:2, 2]) / np.diag(K_image)[:2]
-    dx, dy = d[:, 0], d[:, 1]
-    if rotation == "upright":
-        a, b = np.arctan(dy / np.sqrt(1 + dx * dx)), np.arctan(dx)
-        first, second = _batch_rot("x", a), _batch_rot("y", b)
-    else:
-        a, b = np.arctan(dx / np.sqrt(1 + dy * dy)), np.arctan(dy)
-        first, second = _batch_rot("y", a), _batch_rot("x", b)
-    return first @ second
-
-
-def _batch_rot(axis: str, angle: np.ndarray) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    R = np.zeros(angle.shape + (3, 3))
-    if axis == "x":
-        R[:, 0, 0] = 1
-        R[:, 1, 1], R[:, 1, 2], R[:, 2, 1], R[:, 2, 2] = c, -s, s, c
-    else:
-        R[:, 1, 1] = 1
-        R[:, 0, 0], R[:, 0, 2], R[:, 2, 0], R[:, 2, 2] = c, -s, s, c
-    return R
-
-
 def _patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: _Shape) -> np.ndarray:
     """(M, 3, 3) maps patch pixels -> image pixels (H^-1) for M centres."""
     h, w = shape.size
@@ -213,7 +190,7 @@ def _patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: _Shape) -> 
         M[:, 0, 2], M[:, 1, 2] = x0, y0
         return M
     Kp_inv = np.linalg.inv(patch_intrinsics(shape.size, shape.focal))
-    R = _rotations(K_image, centers, shape.rotation)
+    R = rotations_toward(K_image, centers, shape.rotation)
     return K_image @ np.transpose(R, (0, 2, 1)) @ Kp_inv
 
 
