@@ -432,7 +432,7 @@ def plan_layout(
     c = constraints if constraints is not None else InputConstraints()
     image_size, patch_size = check_layout_args(
         image_size=image_size, method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
-        rows=rows, padding=padding, rotation=rotation, constraints=c, K_image=K_image,
+        rows=rows, padding=padding, rotation=rotation, constraints=c,
     )
     if method == "full":
         H_img, W_img = image_size

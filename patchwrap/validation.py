@@ -11,7 +11,16 @@ import torch
 from .camera import Intrinsics
 from .constraints import InputConstraints
 
-__all__ = ["check_intrinsics", "check_intrinsics_batch", "check_layout_args", "check_image", "METHODS", "WEIGHTS", "ROTATIONS"]
+__all__ = [
+    "check_intrinsics",
+    "check_intrinsics_batch",
+    "check_layout_args",
+    "check_layout_options",
+    "check_image",
+    "METHODS",
+    "WEIGHTS",
+    "ROTATIONS",
+]
 
 METHODS = ("warp", "crop", "full")
 ROTATIONS = ("upright", "paper")
@@ -84,10 +93,20 @@ def check_choice(value: Any, options: tuple[str, ...], name: str) -> str:
 
 def check_layout_args(
     *, image_size: Any, method: Any, patch_size: Any, num_patches: Any, focal: Any, rows: Any, padding: Any,
-    rotation: Any, constraints: InputConstraints, K_image: np.ndarray,
+    rotation: Any, constraints: InputConstraints,
 ) -> tuple[tuple[int, int], Optional[tuple[int, int]]]:
     """Validate plan_layout's arguments; returns (image_size, patch_size)."""
     image_size = check_size(image_size, "image_size")
+    patch_size = check_layout_options(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
+                                      rows=rows, padding=padding, rotation=rotation, constraints=constraints)
+    return image_size, patch_size
+
+
+def check_layout_options(
+    *, method: Any, patch_size: Any, num_patches: Any, focal: Any, rows: Any, padding: Any, rotation: Any,
+    constraints: InputConstraints,
+) -> Optional[tuple[int, int]]:
+    """Validate the layout settings shared by plan_layout and PatchWrapper; returns patch_size as (h, w)."""
     check_choice(method, METHODS, "method")
     check_choice(rotation, ROTATIONS, "rotation")
     if not isinstance(constraints, InputConstraints):
@@ -112,7 +131,7 @@ def check_layout_args(
         raise ValueError(f"padding must be a fraction in [0, 1), got {padding!r}")
     if method == "full" and any(v is not None for v in (patch_size, num_patches, focal)):
         raise ValueError("method='full' runs the model on the whole image: patch_size, num_patches and focal must be None")
-    return image_size, patch_size
+    return patch_size
 
 
 def check_image(image: Any, name: str = "image") -> tuple[torch.Tensor, bool, bool]:

@@ -22,7 +22,7 @@ from .geometry import Rotation
 from .layout import Method, PatchLayout, plan_layout
 from .merge import MergedDepth, Weight, merge_patches
 from .model_input import plan_model_input
-from .validation import check_image, check_intrinsics_batch
+from .validation import check_image, check_intrinsics_batch, check_layout_options
 
 __all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model"]
 
@@ -200,22 +200,14 @@ class PatchWrapper:
             raise TypeError(f"model must be callable (a torch.nn.Module or a function), got {type(model).__name__}")
         if constraints is None:
             constraints = InputConstraints()
-        elif not isinstance(constraints, InputConstraints):
-            raise TypeError(f"constraints must be an InputConstraints, got {type(constraints).__name__}")
         if isinstance(dtype, torch.dtype):
             dtype = str(dtype).replace("torch.", "")
+        patch_size = check_layout_options(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
+                                          rows=rows, padding=padding, rotation=rotation, constraints=constraints)
         self.settings = WrapperSettings(
             method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows, padding=padding,
             rotation=rotation, batch_size=batch_size, weight=weight, dtype=dtype, invalid_depth=invalid_depth,
         )
-        if patch_size is not None:
-            problems = constraints.size_violations(tuple(patch_size))
-            if problems:
-                raise ValueError(f"patch_size {tuple(patch_size)} breaks the model's constraints: {'; '.join(problems)}")
-        if method == "crop" and focal is not None:
-            raise ValueError("focal is refused with method='crop': a crop keeps the image focal (f' = f)")
-        if method == "full" and any(v is not None for v in (patch_size, num_patches, focal)):
-            raise ValueError("method='full' runs the model on the whole image: patch_size, num_patches and focal must be None")
         self.model = model
         self.constraints = constraints
         self.device = torch.device(device) if device is not None else _model_device(model)
