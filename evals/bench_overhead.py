@@ -9,7 +9,7 @@ layouts, times with ``time.perf_counter`` (median of ``--repeats`` after one war
   (c) the model's forward on the full image padded to a multiple of 32 (384x1248);
   (d) ``PatchWrapper.predict`` with a model that returns at once (``torch.ones``): the pipeline's own cost;
 
-and the ratios b/a, b/c, d/b. The model is a random-weight timm ResNet-50 encoder with a light
+and the ratios b/a, (a+d)/a, b/c, d/b. The model is a random-weight timm ResNet-50 encoder with a light
 FPN-style decoder (nothing is downloaded). Run: ``python evals/bench_overhead.py [--repeats 5]``.
 """
 
@@ -282,7 +282,7 @@ def main(argv=None) -> int:
         print(f"      {case['note']}; planned in {1000 * case['plan_s']:.0f} ms (first call, then cached)")
     print()
     head = (f"{'layout':<18} {'patches':>7} {'patch px':>9} {'(a) ms':>9} {'(b) ms':>9} {'(c) ms':>9} {'(d) ms':>8} "
-            f"{'b/a':>6} {'b/c':>6} {'d/b':>6}")
+            f"{'b/a':>6} {'(a+d)/a':>8} {'b/c':>6} {'d/b':>6}")
     print(head)
     print("-" * len(head))
     c = times["c"]
@@ -291,11 +291,12 @@ def main(argv=None) -> int:
         a, b, d = times[f"a{i}"], times[f"b{i}"], times[f"d{i}"]
         px = len(lay) * lay.patch_size[0] * lay.patch_size[1]
         print(f"{case['label']:<18} {len(lay):>7} {px:>9} {1000 * a:>9.1f} {1000 * b:>9.1f} {1000 * c:>9.1f} "
-              f"{1000 * d:>8.1f} {b / a:>6.2f} {b / c:>6.2f} {d / b:>6.2f}")
+              f"{1000 * d:>8.1f} {b / a:>6.2f} {(a + d) / a:>8.2f} {b / c:>6.2f} {d / b:>6.2f}")
     print(f"{'full image':<18} {1:>7} {H32 * W32:>9} {'':>9} {'':>9} {1000 * c:>9.1f}")
     print()
-    print("b/a: wrapper vs the model alone on the same patches; b/c: pipeline vs one full-image pass "
-          "(paper: ~1.14); d/b: share of (b) spent outside the model.")
+    print("b/a: wrapper vs the model alone on the same patches; (a+d)/a: the same from the pipeline's own cost, "
+          "steadier on a loaded machine; b/c: pipeline vs one full-image pass (paper: ~1.14); "
+          "d/b: share of (b) spent outside the model.")
     worst = max(spread, key=spread.get)
     print(f"timed rounds: wall {timed_wall:.1f} s, process CPU {timed_cpu:.1f} s "
           f"({100 * timed_cpu / (timed_wall * torch.get_num_threads()):.0f}% of {torch.get_num_threads()} threads x wall); "
