@@ -78,11 +78,13 @@ class InputTransform:
         return y
 
 
-def plan_model_input(patch_size: tuple[int, int], constraints: InputConstraints) -> InputTransform:
+def plan_model_input(patch_size: tuple[int, int], constraints: InputConstraints, scale: float = 1.0) -> InputTransform:
     """The resize and padding that make an (h, w) patch acceptable to the model.
 
     A fixed ``input_size`` gets a keep-aspect resize and centred padding; otherwise the patch is
-    resized only to enter ``pixel_range`` and padded (never resized) for ``aspect_range`` and ``stride``.
+    resized by ``scale`` (the full-image path uses render_focal / f so that the network sees the
+    focal it must see), then only to enter ``pixel_range``, and padded (never resized) for
+    ``aspect_range`` and ``stride``.
     """
     c = constraints
     h, w = patch_size
@@ -91,9 +93,9 @@ def plan_model_input(patch_size: tuple[int, int], constraints: InputConstraints)
         s = min(H_in / h, W_in / w)
         hr, wr = min(H_in, max(1, round(h * s))), min(W_in, max(1, round(w * s)))
     else:
-        hr, wr = h, w
-        if c.pixel_range is not None and not (c.pixel_range[0] <= h * w <= c.pixel_range[1]):
-            target = min(max(h * w, c.pixel_range[0]), c.pixel_range[1])
+        hr, wr = (h, w) if scale == 1.0 else (max(1, round(h * scale)), max(1, round(w * scale)))
+        if c.pixel_range is not None and not (c.pixel_range[0] <= hr * wr <= c.pixel_range[1]):
+            target = min(max(hr * wr, c.pixel_range[0]), c.pixel_range[1])
             s = math.sqrt(target / (h * w))
             hr, wr = max(1, round(h * s)), max(1, round(w * s))
         H_in, W_in = hr, wr

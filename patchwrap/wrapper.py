@@ -110,6 +110,14 @@ def _split_output(out: Any, b: int, size: tuple[int, int]) -> tuple[torch.Tensor
     return shaped(out, "depth"), None if conf is None else shaped(conf, "confidence")
 
 
+def _input_scale(layout: PatchLayout, constraints: InputConstraints) -> float:
+    """Resize factor before the network: warp patches are rendered at the render focal already; the
+    whole image (``method="full"``) is resized so that its focal becomes the render focal."""
+    if layout.method == "full" and constraints.render_focal is not None:
+        return constraints.render_focal / float(layout.K[1, 1])
+    return 1.0
+
+
 def predict_patches(
     model: PatchModel,
     images: torch.Tensor,
@@ -124,16 +132,16 @@ def predict_patches(
     Patches of all images go through the model in batches of ``settings.batch_size``; outputs are
     checked, cropped/resized back to the patch (``plan_model_input``) and merged per image.
     """
-    groups: dict[tuple[int, int], list[int]] = {}
+    groups: dict[tuple[tuple[int, int], float], list[int]] = {}
     for b, lay in enumerate(layouts):
-        groups.setdefault(lay.patch_size, []).append(b)
+        groups.setdefault((lay.patch_size, _input_scale(lay, constraints)), []).append(b)
     results: list[Optional[MergedDepth]] = [None] * len(layouts)
     amp_dtype = {"float16": torch.float16, "bfloat16": torch.bfloat16}.get(settings.dtype or "float32")
-    for size, members in groups.items():
+    for (size, scale), members in groups.items():
         lays = [layouts[b] for b in members]
         patches, _, valid = extract_patch_batch(images[members].to(device), lays, fill=constraints.pad_value)
         K_patch = torch.cat([lay.K_patches(dtype=torch.float32, device=device) for lay in lays])
-        tf = plan_model_input(size, constraints)
+        tf = plan_model_input(size, constraints, scale)
         depth_out = torch.empty((len(patches), *size), dtype=torch.float32, device=device)
         conf_out: Optional[torch.Tensor] = None
         for s in range(0, len(patches), settings.batch_size):

@@ -101,3 +101,23 @@ def test_resize_path_rescales_canonical_depth_once(kwargs, wrapper_kwargs):
     rel = np.abs(pred.depth.numpy()[v] - z[v]) / z[v]
     # bilinear resizing of the distance image costs accuracy, a double or missing rescale costs >20%
     assert np.median(rel) < 1e-2, np.median(rel)
+
+
+class TrainingFocalOracle(torch.nn.Module):
+    """A camera-less model whose metric scale belongs to its training focal: it answers the z-depth
+    the scene would have if its input had been taken at ``focal`` (the oracle's true z' times
+    focal / f_in), like NeWCRFs or DPT do when shown another focal."""
+
+    focal = 900.0
+
+    def forward(self, images, K):
+        return DistanceOracle()(images, K) * self.focal / K[:, 0, 0].view(-1, 1, 1)
+
+
+@pytest.mark.parametrize("method", ["warp", "full"])
+def test_render_focal_is_what_the_model_sees(method):
+    c = InputConstraints(render_focal=TrainingFocalOracle.focal, stride=8)
+    kwargs = dict(patch_size=(288, 432)) if method == "warp" else {}
+    rel, valid = relative_errors(PatchWrapper(TrainingFocalOracle(), constraints=c, method=method, **kwargs), KITTI_K)
+    # seen at 721.5 instead of 900 the depth would be 25% off; resampling costs well under 1%
+    assert np.median(rel) < 5e-3, np.median(rel)
