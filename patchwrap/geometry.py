@@ -19,28 +19,15 @@ __all__ = [
     "rotation_toward",
     "rotations_toward",
     "homography_image_to_patch",
-    "apply_homography",
     "pixel_grid",
     "pixel_rays",
     "depth_ratio",
     "patch_corners",
     "footprint",
     "fraction_outside",
-    "rotation_x",
-    "rotation_y",
 ]
 
 Rotation = Literal["upright", "paper"]
-
-
-def rotation_x(angle: float) -> np.ndarray:
-    """Rotation about the x axis in the sign convention of the seed paper's eq. 10."""
-    return _rotations_x(np.array([angle], dtype=np.float64))[0]
-
-
-def rotation_y(angle: float) -> np.ndarray:
-    """Rotation about the y axis in the sign convention of the seed paper's eq. 10."""
-    return _rotations_y(np.array([angle], dtype=np.float64))[0]
 
 
 def patch_intrinsics(size: tuple[int, int], focal: float) -> np.ndarray:
@@ -102,18 +89,6 @@ def homography_image_to_patch(K_patch: np.ndarray, R_patch_from_image: np.ndarra
     return np.asarray(K_patch, np.float64) @ np.asarray(R_patch_from_image, np.float64) @ np.linalg.inv(
         np.asarray(K_image, np.float64)
     )
-
-
-def apply_homography(H: np.ndarray | torch.Tensor, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Map points (..., 2) through H; returns (mapped (..., 2), homogeneous scale (...)).
-
-    Convention: the scale is the third coordinate of H (x, y, 1); a point maps in front of the
-    target camera only where it is > 0.
-    """
-    Ht = torch.as_tensor(H, dtype=xy.dtype, device=xy.device)
-    q = xy @ Ht[:2, :2].T + Ht[:2, 2]
-    s = xy @ Ht[2, :2] + Ht[2, 2]
-    return q / s.unsqueeze(-1), s
 
 
 def pixel_grid(size: tuple[int, int], *, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:

@@ -19,6 +19,7 @@ from .camera import Intrinsics
 from .constraints import InputConstraints
 from .geometry import (
     Rotation,
+    footprint,
     homography_image_to_patch,
     patch_corners,
     patch_intrinsics,
@@ -69,8 +70,7 @@ class PatchCamera:
 
     def footprint(self) -> np.ndarray:
         """The patch's four corners in the image, (4, 2), clockwise from the top-left."""
-        q = np.concatenate([patch_corners(self.size), np.ones((4, 1))], axis=1) @ np.linalg.inv(self.H).T
-        return q[:, :2] / q[:, 2:3]
+        return footprint(self.H, self.size)[0]
 
 
 @dataclass(frozen=True, eq=False)

@@ -15,6 +15,7 @@ from typing import Literal, Optional, Union
 import numpy as np
 import torch
 
+from .geometry import footprint
 from .layout import PatchLayout
 
 __all__ = ["merge_patches", "MergedDepth", "Weight", "footprint_box"]
@@ -37,12 +38,10 @@ class MergedDepth:
 def footprint_box(H: np.ndarray, size: tuple[int, int], image_size: tuple[int, int]) -> tuple[int, int, int, int]:
     """Integer pixel box (x0, x1, y0, y1), half-open, of the image pixels a patch can reach."""
     H_img, W_img = image_size
-    h, w = size
-    c = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [w - 0.5, h - 0.5, 1], [-0.5, h - 0.5, 1]])
-    q = c @ np.linalg.inv(H).T
-    if np.any(q[:, 2] <= 0):
+    corners, in_front = footprint(H, size)
+    if not in_front:
         return 0, W_img, 0, H_img
-    x, y = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+    x, y = corners[:, 0], corners[:, 1]
     x0 = int(np.clip(math.floor(x.min()), 0, W_img))
     x1 = int(np.clip(math.ceil(x.max()) + 1, 0, W_img))
     y0 = int(np.clip(math.floor(y.min()), 0, H_img))

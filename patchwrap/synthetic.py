@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .geometry import pixel_grid
+from .geometry import pixel_grid, pixel_rays
 from .validation import check_intrinsics
 
 __all__ = ["DISTANCE_SCALE", "scene_distance", "render_scene", "DistanceOracle", "distance_oracle", "demo_camera"]
@@ -32,9 +32,7 @@ def scene_distance(rays: torch.Tensor) -> torch.Tensor:
 
 
 def _rays(K: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
-    g = pixel_grid(size, dtype=torch.float64)
-    Kinv = torch.as_tensor(np.linalg.inv(K), dtype=torch.float64)
-    return g @ Kinv[:, :2].T + Kinv[:, 2]
+    return pixel_rays(K, pixel_grid(size, dtype=torch.float64))
 
 
 def render_scene(image_size: tuple[int, int], K: Any) -> tuple[torch.Tensor, torch.Tensor]:
