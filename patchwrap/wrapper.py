@@ -207,7 +207,8 @@ class PatchWrapper:
         if not callable(model):
             raise TypeError(f"model must be callable (a torch.nn.Module or a function), got {type(model).__name__}")
         if constraints is None:
-            constraints = InputConstraints()
+            own = getattr(model, "constraints", None)
+            constraints = own if isinstance(own, InputConstraints) else InputConstraints()
         if isinstance(dtype, torch.dtype):
             dtype = str(dtype).replace("torch.", "")
         patch_size = check_layout_options(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
@@ -221,6 +222,32 @@ class PatchWrapper:
         self.device = torch.device(device) if device is not None else _model_device(model)
         self._call = as_patch_model(model)
         self._layouts: OrderedDict[tuple, PatchLayout] = OrderedDict()
+
+    @classmethod
+    def from_adapter(cls, name: str, model: Any, **options: Any) -> PatchWrapper:
+        """A wrapper around ``model`` through the adapter registered as ``name``.
+
+        ``options`` holds the adapter's own options (those its constructor names, e.g. a domain
+        preset) and PatchWrapper's (``method``, ``patch_size``, ``batch_size``, ...) in one call;
+        the wrapper plans with the adapter's constraints unless ``constraints`` is given.
+        """
+        from .registry import get_adapter
+
+        adapter_cls = get_adapter(name)
+        wrapper_names = set(inspect.signature(cls.__init__).parameters) - {"self", "model"}
+        accepted = inspect.signature(adapter_cls.__init__).parameters
+        adapter_opts = {k: v for k, v in options.items() if k in accepted and k not in wrapper_names}
+        if "constraints" in options and "constraints" in accepted:
+            adapter_opts["constraints"] = options["constraints"]
+        wrapper_opts = {k: v for k, v in options.items() if k in wrapper_names}
+        unknown = sorted(set(options) - set(adapter_opts) - set(wrapper_opts))
+        if unknown:
+            raise TypeError(f"unknown option(s) {', '.join(unknown)} for adapter {name!r}: adapter options are "
+                            f"{', '.join(sorted(set(accepted) - {'self', 'model'})) or 'none'}; wrapper options are "
+                            f"{', '.join(sorted(wrapper_names))}")
+        adapter = adapter_cls(model, **adapter_opts)
+        wrapper_opts.setdefault("constraints", adapter.constraints)
+        return cls(adapter, **wrapper_opts)
 
     def plan(self, image_size: tuple[int, int], K: Any) -> PatchLayout:
         """The layout this wrapper uses for an image of ``image_size`` = (H, W) and camera ``K`` (cached)."""
