@@ -1,0 +1,82 @@
+"""Local checkpoint files: formats, wrapper keys, prefixes, strictness and the mismatch report."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from adapters import CallableAdapter
+from adapters.checkpoint import load_into, read_state_dict
+
+
+def net() -> torch.nn.Module:
+    return torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.ReLU(), torch.nn.Conv2d(4, 1, 1))
+
+
+@pytest.mark.parametrize("layout", ["plain", "model_state_dict", "model", "state_dict", "module_prefix"])
+@pytest.mark.parametrize("suffix", [".pth", ".pt", ".ckpt"])
+def test_round_trip_through_every_wrapper_layout(tmp_path, layout, suffix):
+    src, dst = net(), net()
+    state = src.state_dict()
+    if layout == "module_prefix":
+        payload = {"model": {f"module.{k}": v for k, v in state.items()}, "optimizer": {"lr": 1e-4}}
+    elif layout == "plain":
+        payload = state
+    else:
+        payload = {layout: state, "epoch": 3}
+    path = tmp_path / f"ckpt{suffix}"
+    torch.save(payload, path)
+    report = CallableAdapter(dst).load_checkpoint(path)
+    assert report.ok and report.loaded == len(state)
+    x = torch.rand(1, 3, 8, 8)
+    assert torch.equal(src(x), dst(x))
+
+
+def test_safetensors(tmp_path):
+    src, dst = net(), net()
+    save_file(src.state_dict(), str(tmp_path / "w.safetensors"))
+    assert load_into(dst, tmp_path / "w.safetensors").ok
+    assert all(torch.equal(a, b) for a, b in zip(src.state_dict().values(), dst.state_dict().values()))
+
+
+def test_mismatch_report_names_every_kind_of_problem(tmp_path):
+    state = net().state_dict()
+    state["extra.weight"] = torch.zeros(2)
+    del state["2.bias"]
+    state["0.weight"] = torch.zeros(5, 3, 3, 3)
+    torch.save(state, tmp_path / "bad.pth")
+    with pytest.raises(ValueError) as err:
+        load_into(net(), tmp_path / "bad.pth")
+    text = str(err.value)
+    assert "1 missing from the checkpoint: 2.bias" in text
+    assert "1 unexpected in the checkpoint: extra.weight" in text
+    assert "0.weight (5, 3, 3, 3) vs model (4, 3, 3, 3)" in text
+    report = load_into(net(), tmp_path / "bad.pth", strict=False)
+    assert not report.ok and report.loaded == 2  # 0.bias and 2.weight
+
+
+@pytest.mark.parametrize("name", ["YvanYin/metric3d_vit_small", "https://example.org/w.pth", "hf://org/model"])
+def test_hub_names_and_urls_are_refused(name):
+    with pytest.raises(ValueError, match="local file"):
+        read_state_dict(name)
+
+
+def test_missing_local_file():
+    with pytest.raises(ValueError, match="does not exist"):
+        read_state_dict("checkpoints/missing.pth")
+
+
+def test_pickled_objects_need_explicit_trust(tmp_path):
+    torch.save({"model": net().state_dict(), "args": argparse.Namespace(lr=1)}, tmp_path / "c.pth")
+    with pytest.raises(ValueError, match="weights_only=False"):
+        read_state_dict(tmp_path / "c.pth")
+    assert "0.weight" in read_state_dict(tmp_path / "c.pth", weights_only=False)
+
+
+def test_a_file_without_tensors_is_refused(tmp_path):
+    torch.save({"epoch": 3}, tmp_path / "c.pth")
+    with pytest.raises(ValueError, match="no state dict"):
+        read_state_dict(tmp_path / "c.pth")
