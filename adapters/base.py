@@ -6,8 +6,9 @@ It never resizes, pads or rescales depth: the core does those, once, from ``cons
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Iterator, Optional, Union
+from typing import Any, ClassVar, Optional, Union
 
 import torch
 

@@ -10,8 +10,9 @@ never hides the others.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from importlib.metadata import entry_points
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
 
 __all__ = ["ENTRY_POINT_GROUP", "register_adapter", "get_adapter", "list_adapters", "plugin_errors", "reload_plugins"]
 
