@@ -1,4 +1,9 @@
-"""The ``patchwrap`` command: ``patchwrap predict`` runs a depth model patch by patch on an image."""
+"""The ``patchwrap`` command.
+
+``patchwrap predict IMAGE... --model module:factory [--adapter NAME] (--K ... | --calib FILE)`` runs a
+depth model patch by patch on images or folders of images; ``patchwrap predict --demo`` on a
+generated scene with exact depth; ``patchwrap adapters`` lists the registered adapters.
+"""
 
 from __future__ import annotations
 
@@ -16,13 +21,14 @@ import torch
 
 from .camera import Intrinsics
 from .constraints import InputConstraints
-from .io import colorize_depth, write_depth_png, write_image, write_json, write_npy
+from .io import colorize_depth, draw_layout, write_depth_png, write_image, write_json, write_npy
 from .wrapper import PatchWrapper
 
-__all__ = ["main", "load_factory"]
+__all__ = ["main", "load_factory", "read_calibration"]
 
 DEMO_SIZE = (375, 1242)
 DEMO_HFOV_DEG = 100.0
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
 def load_factory(spec: str) -> Any:
@@ -53,34 +59,65 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 
 def _parse_K(text: str) -> np.ndarray:
-    path = Path(text)
-    if path.suffix == ".json" and path.exists():
-        data = json.loads(path.read_text())
-        if isinstance(data, list):
-            data = data[0]
-        return Intrinsics.from_matrix(np.asarray(data["K"] if isinstance(data, dict) else data)).numpy()
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--K must be fx,fy,cx,cy or a JSON file with 'K', got {text!r}") from None
-    if len(values) == 4:
-        return Intrinsics(*values).numpy()
-    if len(values) == 9:
-        return Intrinsics.from_matrix(np.reshape(values, (3, 3))).numpy()
+        raise argparse.ArgumentTypeError(f"--K must be fx,fy,cx,cy or 9 values of a 3x3 matrix, got {text!r}") from None
+    try:
+        if len(values) == 4:
+            return Intrinsics(*values).numpy()
+        if len(values) == 9:
+            return Intrinsics.from_matrix(np.reshape(values, (3, 3))).numpy()
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--K: {exc}") from None
     raise argparse.ArgumentTypeError(f"--K must hold 4 values fx,fy,cx,cy or 9 (row-major 3x3), got {len(values)}")
 
 
+def read_calibration(path: Path, camera: str = "2") -> np.ndarray:
+    """K from a calibration file: KITTI ``calib_cam_to_cam.txt`` (``P_rect_02``), KITTI object
+    calibration (``P2:``), or JSON with ``"K"`` (a data manifest's first entry)."""
+    if not path.is_file():
+        raise ValueError(f"--calib: no file {path}")
+    text = path.read_text()
+    if path.suffix == ".json":
+        data = json.loads(text)
+        data = data[0] if isinstance(data, list) else data
+        return Intrinsics.from_matrix(np.asarray(data["K"] if isinstance(data, dict) else data)).numpy()
+    for line in text.splitlines():
+        key, _, rest = line.partition(":")
+        if key.strip() in (f"P_rect_0{camera}", f"P{camera}"):
+            return Intrinsics.from_projection(np.array(rest.split(), dtype=np.float64).reshape(3, 4)).numpy()
+    raise ValueError(f"--calib: {path} has no P_rect_0{camera} or P{camera} line, and is not JSON with 'K'")
+
+
+def _image_files(inputs: Sequence[Path]) -> list[Path]:
+    files: list[Path] = []
+    for item in inputs:
+        if item.is_dir():
+            files += sorted(p for p in item.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        elif item.is_file():
+            files.append(item)
+        else:
+            raise ValueError(f"no image or folder {item}")
+    if not files:
+        raise ValueError(f"no images found in {', '.join(map(str, inputs))}")
+    return files
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="patchwrap", description=__doc__)
+    parser = argparse.ArgumentParser(prog="patchwrap", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("predict", help="predict metric depth of an image patch by patch")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--image", type=Path, help="RGB image file (PNG/JPEG)")
-    src.add_argument("--demo", action="store_true",
-                     help=f"use a generated {DEMO_SIZE[0]}x{DEMO_SIZE[1]}, {DEMO_HFOV_DEG:.0f}-degree analytic scene "
-                          "with exact depth (see patchwrap.synthetic)")
-    p.add_argument("--K", type=_parse_K, help="intrinsics: fx,fy,cx,cy, 9 values, or a JSON file with 'K'")
+    p = sub.add_parser("predict", help="predict metric depth of images patch by patch")
+    p.add_argument("images", nargs="*", type=Path, help="image files or folders of images")
+    p.add_argument("--demo", action="store_true",
+                   help=f"use a generated {DEMO_SIZE[0]}x{DEMO_SIZE[1]}, {DEMO_HFOV_DEG:.0f}-degree analytic scene "
+                        "with exact depth (see patchwrap.synthetic)")
     p.add_argument("--model", required=True, help="model factory as module:factory (called with no arguments)")
+    p.add_argument("--adapter", default=None, help="registered adapter name (see `patchwrap adapters`)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="local checkpoint file loaded by the adapter")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--K", type=_parse_K, help="intrinsics: fx,fy,cx,cy, or 9 values of the 3x3 matrix")
+    cam.add_argument("--calib", type=Path, help="KITTI calibration file (P_rect_02 / P2) or JSON with 'K'")
     p.add_argument("--constraints", type=str, default=None,
                    help="InputConstraints as JSON, e.g. '{\"stride\": 32, \"render_focal\": 715}'")
     p.add_argument("--method", choices=["warp", "crop", "full"], default="warp")
@@ -93,86 +130,127 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--device", default=None)
     p.add_argument("--out", type=Path, default=Path("outputs/predict"), help="output folder")
+    sub.add_parser("adapters", help="list the registered adapters and their default constraints")
     return parser
 
 
-def _constraints(model: Any, text: Optional[str]) -> Optional[InputConstraints]:
-    if text is not None:
-        return InputConstraints.model_validate_json(text)
-    found = getattr(model, "constraints", None)
-    return found if isinstance(found, InputConstraints) else None
-
-
-def run_predict(args: argparse.Namespace) -> dict:
+def _wrapper(args: argparse.Namespace) -> PatchWrapper:
     model = load_factory(args.model)
     if isinstance(model, torch.nn.Module) and args.device:
         model = model.to(args.device)
-    truth = None
+    options = dict(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches, focal=args.focal,
+                   rows=args.rows, padding=args.padding, rotation=args.rotation, batch_size=args.batch_size,
+                   device=args.device)
+    if args.constraints is not None:
+        options["constraints"] = InputConstraints.model_validate_json(args.constraints)
+    if args.adapter is not None:
+        wrapper = PatchWrapper.from_adapter(args.adapter, model, **options)
+        if args.checkpoint is not None:
+            print(wrapper.model.load_checkpoint(args.checkpoint))
+        return wrapper
+    if args.checkpoint is not None:
+        raise ValueError("--checkpoint needs --adapter (the adapter knows the family's checkpoint layout)")
+    return PatchWrapper(model, **options)
+
+
+def _save(out: Path, stem: str, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray, layout) -> int:
+    write_npy(out / f"{stem}_depth.npy", depth.astype(np.float32))
+    clipped = write_depth_png(out / f"{stem}_depth.png", depth)
+    color = colorize_depth(depth, valid)
+    blend = np.where(valid[..., None], color, (rgb * 0.5).astype(np.uint8))
+    write_image(out / f"{stem}_color.png", draw_layout(blend, [p.footprint() for p in layout.patches]))
+    return clipped
+
+
+def run_predict(args: argparse.Namespace) -> dict:
+    if args.demo == bool(args.images):
+        raise ValueError("give image files or folders, or --demo (not both)")
+    wrapper = _wrapper(args)
+    results = []
     if args.demo:
         from .synthetic import demo_camera, render_scene
 
         K = args.K if args.K is not None else demo_camera(DEMO_SIZE, DEMO_HFOV_DEG)
         image_t, truth = render_scene(DEMO_SIZE, K)
-        image: Any = image_t
-        rgb_preview = (image_t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        rgb = (image_t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        jobs = [("demo", image_t, rgb, truth.numpy())]
+        write_image(args.out / "demo_image.png", rgb)
     else:
         import cv2
 
-        if args.K is None:
-            raise ValueError("--K is required with --image (fx,fy,cx,cy or a JSON file with 'K')")
-        K = args.K
-        bgr = cv2.imread(str(args.image), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"--image: cannot read {args.image}")
-        image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        rgb_preview = image
-    wrapper = PatchWrapper(
-        model, constraints=_constraints(model, args.constraints), method=args.method, patch_size=args.patch_size,
-        num_patches=args.num_patches, focal=args.focal, rows=args.rows, padding=args.padding,
-        rotation=args.rotation, batch_size=args.batch_size, device=args.device,
-    )
-    t0 = time.perf_counter()
-    layout = wrapper.plan(tuple(rgb_preview.shape[:2]), K)
-    t1 = time.perf_counter()
-    pred = wrapper.predict(image, K)
-    t2 = time.perf_counter()
-    depth = np.asarray(pred.depth.cpu() if torch.is_tensor(pred.depth) else pred.depth)
-    valid = np.asarray(pred.valid.cpu() if torch.is_tensor(pred.valid) else pred.valid)
-    out = args.out
-    summary = {
-        "layout": layout.describe(),
-        "patch_centers": [list(p.center) for p in layout.patches],
-        "valid_fraction": float(valid.mean()),
-        "plan_seconds": round(t1 - t0, 4),
-        "predict_seconds": round(t2 - t1, 4),
-        "K": np.asarray(K).tolist(),
-    }
-    if truth is not None:
-        z = truth.numpy()
-        rel = np.abs(depth[valid] - z[valid]) / z[valid]
-        summary["abs_rel_vs_exact_depth"] = {"median": float(np.median(rel)), "p99": float(np.percentile(rel, 99))}
-        write_image(out / "image.png", rgb_preview)
-    write_npy(out / "depth.npy", depth.astype(np.float32))
-    write_depth_png(out / "depth.png", depth)
-    write_image(out / "depth_color.png", colorize_depth(depth, valid))
-    write_json(out / "summary.json", summary)
+        if args.K is None and args.calib is None:
+            raise ValueError("give the camera: --K fx,fy,cx,cy or --calib FILE")
+        K = args.K if args.K is not None else read_calibration(args.calib)
+        jobs = []
+        for f in _image_files(args.images):
+            bgr = cv2.imread(str(f), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise ValueError(f"cannot read image {f}")
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            jobs.append((f.stem, rgb, rgb, None))
+    from tqdm import tqdm
+
+    for stem, image, rgb, truth in tqdm(jobs, desc="predict", unit="image", disable=len(jobs) < 2):
+        t0 = time.perf_counter()
+        pred = wrapper.predict(image, K)
+        seconds = time.perf_counter() - t0
+        depth = np.asarray(pred.depth.cpu() if torch.is_tensor(pred.depth) else pred.depth)
+        valid = np.asarray(pred.valid.cpu() if torch.is_tensor(pred.valid) else pred.valid)
+        clipped = _save(args.out, stem, rgb, depth, valid, pred.layout)
+        entry = {"image": stem, "layout": pred.layout.describe(), "valid_fraction": float(valid.mean()),
+                 "predict_seconds": round(seconds, 4), "clipped_above_255.99m": clipped,
+                 "patch_centers": [list(p.center) for p in pred.layout.patches]}
+        if truth is not None:
+            rel = np.abs(depth[valid] - truth[valid]) / truth[valid]
+            entry["abs_rel_vs_exact_depth"] = {"median": float(np.median(rel)), "p99": float(np.percentile(rel, 99))}
+        results.append(entry)
+    summary = {"K": np.asarray(K).tolist(), "adapter": args.adapter, "method": args.method, "images": results}
+    write_json(args.out / "summary.json", summary)
     return summary
+
+
+def list_adapter_rows() -> list[tuple[str, str, str]]:
+    """(name, first docstring line, default constraints) of every registered adapter."""
+    from .registry import get_adapter, list_adapters, plugin_errors
+
+    rows = []
+    for name in list_adapters():
+        cls = get_adapter(name)
+        doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
+        try:
+            constraints = cls(torch.nn.Identity()).constraints
+            text = ", ".join(f"{k}={v}" for k, v in constraints.model_dump().items()
+                             if v != InputConstraints.model_fields[k].default)
+        except Exception:  # an adapter may need its family's real model to report them
+            text = "(depend on the model)"
+        rows.append((name, doc, text or "none"))
+    for name, error in plugin_errors().items():
+        rows.append((name, f"FAILED TO LOAD: {error}", ""))
+    return rows
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.command == "adapters":
+            for name, doc, constraints in list_adapter_rows():
+                print(f"{name:<20} {doc}\n{'':<20} constraints: {constraints}")
+            return 0
         summary = run_predict(args)
     except (ValueError, TypeError) as exc:
         print(f"patchwrap: error: {exc}", file=sys.stderr)
         return 2
-    print(summary["layout"])
-    print(f"valid pixels {100 * summary['valid_fraction']:.1f}%, predict {summary['predict_seconds']:.2f} s")
-    if "abs_rel_vs_exact_depth" in summary:
-        e = summary["abs_rel_vs_exact_depth"]
-        print(f"relative error vs the scene's exact depth: median {e['median']:.2e}, p99 {e['p99']:.2e}")
-    print(f"wrote {args.out}/depth.png (uint16, metres x 256), depth.npy, depth_color.png, summary.json")
+    for entry in summary["images"]:
+        print(f"{entry['image']}: {entry['layout']}; valid {100 * entry['valid_fraction']:.1f}%, "
+              f"predict {entry['predict_seconds']:.2f} s")
+        if entry["clipped_above_255.99m"]:
+            print(f"  {entry['clipped_above_255.99m']} pixels above 255.99 m clipped in the 16-bit PNG")
+        if "abs_rel_vs_exact_depth" in entry:
+            e = entry["abs_rel_vs_exact_depth"]
+            print(f"  relative error vs the scene's exact depth: median {e['median']:.2e}, p99 {e['p99']:.2e}")
+    print(f"wrote {args.out}/: <image>_depth.png (uint16, metres x 256), <image>_depth.npy, "
+          "<image>_color.png (layout drawn), summary.json")
     return 0
 
 

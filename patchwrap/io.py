@@ -12,7 +12,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["atomic_write", "write_depth_png", "write_json", "write_npy", "colorize_depth", "write_image"]
+__all__ = ["atomic_write", "write_depth_png", "write_json", "write_npy", "colorize_depth", "write_image", "draw_layout"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
@@ -39,10 +39,25 @@ def _imwrite(image: np.ndarray) -> Callable[[str], None]:
     return write
 
 
-def write_depth_png(path, depth: np.ndarray, scale: float = 256.0) -> Path:
-    """Depth (H, W) metres as a 16-bit PNG of value depth x scale (KITTI: 256), 0 = invalid."""
-    value = np.clip(np.nan_to_num(depth, nan=0.0) * scale + 0.5, 0, 65535).astype(np.uint16)
-    return atomic_write(path, _imwrite(value))
+def write_depth_png(path, depth: np.ndarray, scale: float = 256.0) -> int:
+    """Depth (H, W) metres as a 16-bit PNG of value depth x scale (KITTI: 256), 0 = invalid.
+
+    Depths above 65535 / scale (255.99 m for KITTI's 256) are clipped; returns how many were.
+    """
+    value = np.nan_to_num(depth, nan=0.0, posinf=0.0) * scale + 0.5
+    clipped = int((value > 65535).sum())
+    atomic_write(path, _imwrite(np.clip(value, 0, 65535).astype(np.uint16)))
+    return clipped
+
+
+def draw_layout(rgb: np.ndarray, footprints: list[np.ndarray], color=(255, 255, 255)) -> np.ndarray:
+    """The image with each patch footprint (4, 2) drawn as a closed polygon (pixel-centre coordinates)."""
+    out = np.ascontiguousarray(rgb.copy())
+    shift = 4  # sub-pixel precision for cv2
+    for corners in footprints:
+        pts = np.round(np.asarray(corners) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(out, [pts], isClosed=True, color=color, thickness=2, lineType=cv2.LINE_AA, shift=shift)
+    return out
 
 
 def write_image(path, rgb: np.ndarray) -> Path:
