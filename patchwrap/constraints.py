@@ -74,6 +74,9 @@ class InputConstraints(BaseModel):
         h, w = size
         reasons = []
         if self.input_size is not None:
+            if self.render_focal is not None and tuple(size) != tuple(self.input_size):
+                reasons.append(f"a model with a fixed input_size {tuple(self.input_size)} and a render_focal sees that "
+                               "focal only in patches of exactly input_size (a resize would change it)")
             return reasons
         if h % self.stride or w % self.stride:
             reasons.append(f"sides must be multiples of stride {self.stride}")

@@ -367,6 +367,8 @@ def _candidate_shapes(
         focals = [f_img * s for s in (0.625, 0.8, 1.0, 1.25, 1.6)]
     else:
         focals = [f_img]
+    if patch_size is None and c.input_size is not None and c.render_focal is not None and method == "warp":
+        patch_size = c.input_size  # any other size would be resized and change the focal the model sees
     if patch_size is not None:
         return [_Shape(method, patch_size, f, rotation) for f in focals]
     H_img, W_img = image_size

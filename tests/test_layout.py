@@ -210,3 +210,14 @@ def test_vertical_fit_rule():
     h_max = 2 * f * math.tan(vfov / 2)
     with pytest.raises(ValueError):
         plan_layout(KITTI_SIZE, KITTI_K, patch_size=(int(h_max) + 2, 400))
+
+
+def test_fixed_input_size_with_render_focal_plans_patches_of_that_size():
+    """A camera-less model with a fixed input: only patches of exactly that size keep its focal."""
+    c = InputConstraints(input_size=(288, 384), render_focal=700.0)
+    layout = plan_layout(KITTI_SIZE, KITTI_K, constraints=c)
+    assert layout.patch_size == (288, 384) and layout.focal == 700.0
+    from patchwrap.model_input import plan_model_input
+    assert plan_model_input(layout.patch_size, c).is_identity
+    with pytest.raises(ValueError, match="exactly input_size"):
+        plan_layout(KITTI_SIZE, KITTI_K, constraints=c, patch_size=(240, 320))
