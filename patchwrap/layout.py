@@ -26,6 +26,7 @@ from .geometry import (
     rotation_toward,
     rotations_toward,
 )
+from .model_input import plan_model_input
 
 __all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "coverage_mask", "enclosed_holes"]
 
@@ -395,13 +396,11 @@ def _candidate_shapes(
         if h_max < stride:
             continue
         hs = sorted({_round_to(h_max * t, stride) for t in np.linspace(0.4 / rows, 1.0, 13)})
-        for h in hs:
-            if h > h_max:
-                continue
-            for a in aspects:
-                w = _round_to(h * a, stride)
-                if w > w_max or c.size_violations((h, w)):
-                    continue
+        sizes = [(h, _round_to(h * a, stride)) for h in hs if h <= h_max for a in aspects]
+        if c.input_size is not None and c.input_size[0] <= h_max:
+            sizes.append(tuple(c.input_size))  # rendered at the input size: no resize
+        for h, w in dict.fromkeys(sizes):
+            if w <= w_max and not c.size_violations((h, w)):
                 shapes.append(_Shape(method, (h, w), f, rotation))
     return shapes
 
@@ -452,26 +451,33 @@ def plan_layout(
             continue
         cov = _coverage(K_image, shape, centers, grid)
         h, w = shape.size
-        scored.append((cov, abs(math.log(shape.focal / f_img)), abs(w / h - PREFERRED_ASPECT), -h, shape, centers))
+        scored.append((cov, shape, centers))
     if not scored:
         raise ValueError(_no_footprint_message(image_size, K_image, shapes, padding, method))
     scored.sort(key=lambda s: -s[0])
     refine = _best_row if rows == 1 else _best_spread
-    scored = [(refine(K_image, image_size, s[4], padding, num_patches, s[5], grid, rows),) for s in scored[:_REFINED]]
-    scored = [(cov, abs(math.log(sh.focal / f_img)), abs(sh.size[1] / sh.size[0] - PREFERRED_ASPECT),
-               -sh.size[0], sh, c) for (cov, sh, c), in scored]
+    scored = [(refine(K_image, image_size, s[1], padding, num_patches, s[2], grid, rows),) for s in scored[:_REFINED]]
+    scored = [(cov, _preference(sh, c, f_img), sh, cs) for (cov, sh, cs), in scored]
     scored = [s for s in scored if s[0] >= 0]
     if not scored:
         raise ValueError(f"no admissible layout of {rows} rows without enclosed holes for the {image_size[0]}x"
                          f"{image_size[1]} image: use fewer rows or a taller patch_size")
     best_cov = max(s[0] for s in scored)
     pool = [s for s in scored if s[0] >= best_cov - COVERAGE_TOLERANCE]
-    _, _, _, _, shape, centers = min(pool, key=lambda s: (s[1], s[2], s[3], -s[0]))
+    _, _, shape, centers = min(pool, key=lambda s: (s[1], -s[0]))
     patches = tuple(make_patch(K_image, (cx_, cy_), shape.size, method=method, focal=shape.focal, rotation=rotation)
                     for cx_, cy_ in centers)
     layout = PatchLayout(image_size, K_image, patches, method, rotation, float(padding))
     object.__setattr__(layout, "coverage", float(coverage_mask(layout).mean()))
     return layout
+
+
+def _preference(shape: _Shape, c: InputConstraints, f_img: float) -> tuple:
+    """How layouts of equal coverage are ranked: no resize before the network, f' nearest f, aspect
+    nearest 1.5, taller patches."""
+    h, w = shape.size
+    resize = not plan_model_input(shape.size, c).is_identity
+    return resize, abs(math.log(shape.focal / f_img)), abs(w / h - PREFERRED_ASPECT), -h
 
 
 def _best_spread(K_image, image_size, shape, padding, num_patches, centers, grid, rows):

@@ -56,8 +56,8 @@ class InputTransform:
         fill = torch.tensor(self.pad_value, dtype=patches.dtype, device=patches.device).view(1, 3, 1, 1)
         x = patches
         if self.resized != self.patch_size:
-            down = self.resized[0] < self.patch_size[0]
-            x = F.interpolate(x, size=self.resized, mode="bilinear", align_corners=False, antialias=down)
+            # plain bilinear, no antialiasing: what the families' own recipes do (cv2 INTER_LINEAR)
+            x = F.interpolate(x, size=self.resized, mode="bilinear", align_corners=False)
         if self.input_size != self.resized:
             out = fill.expand(x.shape[0], 3, *self.input_size).clone()
             top, left = self.pad

@@ -235,15 +235,15 @@ class PatchWrapper:
 
         adapter_cls = get_adapter(name)
         wrapper_names = set(inspect.signature(cls.__init__).parameters) - {"self", "model"}
-        accepted = inspect.signature(adapter_cls.__init__).parameters
-        adapter_opts = {k: v for k, v in options.items() if k in accepted and k not in wrapper_names}
-        if "constraints" in options and "constraints" in accepted:
-            adapter_opts["constraints"] = options["constraints"]
-        wrapper_opts = {k: v for k, v in options.items() if k in wrapper_names}
+        accepted = set(inspect.signature(adapter_cls.__init__).parameters) - {"self", "model"}
+        # a name both take (``focal``: the training focal of a camera-less family, ``constraints``)
+        # belongs to the adapter, and the wrapper plans with the adapter's constraints
+        adapter_opts = {k: v for k, v in options.items() if k in accepted}
+        wrapper_opts = {k: v for k, v in options.items() if k in wrapper_names and k not in accepted}
         unknown = sorted(set(options) - set(adapter_opts) - set(wrapper_opts))
         if unknown:
             raise TypeError(f"unknown option(s) {', '.join(unknown)} for adapter {name!r}: adapter options are "
-                            f"{', '.join(sorted(set(accepted) - {'self', 'model'})) or 'none'}; wrapper options are "
+                            f"{', '.join(sorted(accepted)) or 'none'}; wrapper options are "
                             f"{', '.join(sorted(wrapper_names))}")
         adapter = adapter_cls(model, **adapter_opts)
         wrapper_opts.setdefault("constraints", adapter.constraints)
@@ -261,6 +261,11 @@ class PatchWrapper:
             key[0], K_np, constraints=self.constraints, method=s.method, patch_size=s.patch_size,
             num_patches=s.num_patches, focal=s.focal, rows=s.rows, padding=s.padding, rotation=s.rotation,
         )
+        render = self.constraints.render_focal
+        if s.method == "crop" and render is not None and abs(layout.focal / render - 1) > 0.01:
+            warnings.warn(f"crop patches keep the image focal f={layout.focal:.1f}, but the model expects "
+                          f"render_focal={render:.1f}: its metric depth will be about {render / layout.focal:.2f} "
+                          "times off (use method='warp')", RuntimeWarning, stacklevel=3)
         self._layouts[key] = layout
         if len(self._layouts) > self._CACHE_SIZE:
             self._layouts.popitem(last=False)

@@ -1,0 +1,116 @@
+"""``depth_anything_v2``: Depth Anything V2 metric models (Yang et al., 2024), camera-less.
+
+Conventions read from DepthAnything/Depth-Anything-V2 at commit a561b849ebae10a6f5ef49e26c83cbbcd36c71bf
+(2026-03-24), ``metric_depth/``:
+
+- call (``depth_anything_v2/dpt.py``, ``DepthAnythingV2.forward(x)``): ``depth = model(x)``, x (B, 3, H, W)
+  with H and W multiples of 14 (``dinov2_layers/patch_embed.py`` asserts it); the result is (B, H, W),
+  the DPT head's sigmoid times ``max_depth``, so in (0, max_depth): 20 m for the Hypersim (indoor)
+  models, 80 m for the Virtual KITTI 2 (outdoor) ones (``README.md``, ``run.py``).
+- input (``DepthAnythingV2.image2tensor``): BGR uint8 -> RGB / 255, resized keeping aspect so that the
+  short side is at least ``input_size`` (518) with sides multiples of 14, then ImageNet mean
+  (0.485, 0.456, 0.406) / std (0.229, 0.224, 0.225). At 518 x 1708 that resize is the identity.
+- camera: none; trained at short side 518 (crops 518 x 518, ``train.py --img-size``), so the metric scale
+  belongs to the training camera at that scale: about 1001.5 px outdoor (Virtual KITTI 2, 375 -> 518),
+  about 598 px indoor (Hypersim).
+- checkpoint: the released files are plain state dicts (``pretrained.*`` DINOv2 encoder, ``depth_head.*``)
+  loaded strictly (``run.py``); ``train.py`` saves ``{'model': ddp.state_dict(), 'optimizer': ...}`` with
+  ``module.`` keys: both are read here. Encoder ``pretrained.*`` (its lr in ``train.py``; the head x10).
+- quirks: ``image2tensor`` (used by ``infer_image``) moves the input to CUDA whenever CUDA is available,
+  whatever the model's device. This adapter never calls it: it normalises tensors itself and feeds them
+  on the model's own device and dtype, so a CPU model on a CUDA machine works. The DINOv2 attention
+  (``dinov2_layers/attention.py``) calls xformers whenever it imports, with no device check, which
+  breaks CPU runs; the adapter cannot change that without editing the user's model, so a failing CPU
+  call with xformers present is re-raised with what to do.
+
+Checked in CI against a stand-in built from real layers (a timm ViT with 14-pixel patches) with the
+same API.
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from typing import Any, ClassVar, Literal, Optional
+
+import torch
+
+from patchwrap.constraints import InputConstraints
+from patchwrap.registry import register_adapter
+
+from .base import DepthAdapter, TrainOutput
+from .newcrfs import IMAGENET_MEAN, IMAGENET_STD, _check_focal, _normalised
+
+__all__ = ["DepthAnythingV2Adapter", "DEPTH_ANYTHING_V2_DOMAINS"]
+
+#: domain -> (training focal in px at the 518 input scale, max_depth in m) of the released metric models.
+DEPTH_ANYTHING_V2_DOMAINS: dict[str, tuple[float, float]] = {"outdoor": (1001.5, 80.0), "indoor": (598.0, 20.0)}
+
+
+def _uses_xformers(model: Any) -> bool:
+    """Whether a submodule's defining module imported xformers (upstream's ``XFORMERS_AVAILABLE`` flag)."""
+    if not isinstance(model, torch.nn.Module):
+        return False
+    for m in model.modules():
+        if getattr(sys.modules.get(type(m).__module__), "XFORMERS_AVAILABLE", False) is True:
+            return True
+    return False
+
+
+@register_adapter("depth_anything_v2")
+class DepthAnythingV2Adapter(DepthAdapter):
+    """Depth Anything V2's metric ``DepthAnythingV2`` (or any model with its API) in the core contract.
+
+    ``domain``: ``"outdoor"`` (Virtual KITTI 2: render focal 1001.5 px, max_depth 80) or ``"indoor"``
+    (Hypersim: 598 px, max_depth 20); ``focal`` overrides the render focal (through
+    ``PatchWrapper.from_adapter`` an option named ``focal`` goes to the wrapper instead).
+    Output (b, h, w) metric z-depth; sides multiples of 14; pad value the ImageNet mean.
+    """
+
+    name = "depth_anything_v2"
+    encoder_prefixes: ClassVar[tuple[str, ...]] = ("pretrained.",)
+    checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
+    checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)
+    stride: ClassVar[int] = 14
+
+    def __init__(self, model: Any, constraints: Optional[InputConstraints] = None, *,
+                 domain: Literal["outdoor", "indoor"] = "outdoor", focal: Optional[float] = None) -> None:
+        super().__init__(model, constraints)
+        if domain not in DEPTH_ANYTHING_V2_DOMAINS:
+            raise ValueError(f"depth_anything_v2: domain must be one of {', '.join(DEPTH_ANYTHING_V2_DOMAINS)}, "
+                             f"got {domain!r}")
+        preset_focal, preset_max = DEPTH_ANYTHING_V2_DOMAINS[domain]
+        self.domain = domain
+        self.render_focal = _check_focal(focal) or preset_focal
+        self.max_depth = float(getattr(model, "max_depth", preset_max))
+        other = [d for d, (_, m) in DEPTH_ANYTHING_V2_DOMAINS.items() if d != domain and m == self.max_depth]
+        if focal is None and other:
+            warnings.warn(f"depth_anything_v2: the model's max_depth {self.max_depth:g} is the {other[0]} models', but "
+                          f"domain={domain!r} renders at {preset_focal} px; pass domain={other[0]!r} if it is an "
+                          f"{other[0]} model", UserWarning, stacklevel=2)
+
+    def default_constraints(self) -> InputConstraints:
+        return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=IMAGENET_MEAN,
+                                camera_input=False)
+
+    def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
+        x = _normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.stride, self.name)  # asserted upstream
+        try:
+            out = self.model(x)
+        except Exception as exc:
+            if x.device.type == "cpu" and _uses_xformers(self.model):
+                raise RuntimeError(f"depth_anything_v2: the model failed on the CPU ({type(exc).__name__}: {exc}); its "
+                                   "DINOv2 attention calls xformers whenever xformers is installed, without a device "
+                                   "check: run the model on CUDA, or in an environment without xformers") from exc
+            raise
+        if not isinstance(out, torch.Tensor):
+            raise TypeError(f"depth_anything_v2: the model must return a (b, h, w) tensor, got {type(out).__name__}")
+        if out.ndim == 4 and out.shape[1] == 1:
+            out = out[:, 0]
+        if tuple(out.shape) != (x.shape[0], *x.shape[-2:]):
+            raise ValueError(f"depth_anything_v2: the model returned {tuple(out.shape)} for an input {tuple(x.shape)}; "
+                             "expected (b, h, w)")
+        return TrainOutput(out.to(images.device).float())
+
+    def extra_repr(self) -> str:
+        return f"domain={self.domain!r}, render_focal={self.render_focal}, max_depth={self.max_depth:g}"
