@@ -38,8 +38,8 @@ import torch
 from patchwrap.constraints import InputConstraints
 from patchwrap.registry import register_adapter
 
+from ._common import IMAGENET_MEAN, IMAGENET_STD, check_focal, depth_map, normalised
 from .base import DepthAdapter, TrainOutput
-from .newcrfs import IMAGENET_MEAN, IMAGENET_STD, _check_focal, _normalised
 
 __all__ = ["DepthAnythingV2Adapter", "DEPTH_ANYTHING_V2_DOMAINS"]
 
@@ -62,8 +62,8 @@ class DepthAnythingV2Adapter(DepthAdapter):
     """Depth Anything V2's metric ``DepthAnythingV2`` (or any model with its API) in the core contract.
 
     ``domain``: ``"outdoor"`` (Virtual KITTI 2: render focal 1001.5 px, max_depth 80) or ``"indoor"``
-    (Hypersim: 598 px, max_depth 20); ``focal`` overrides the render focal (through
-    ``PatchWrapper.from_adapter`` an option named ``focal`` goes to the wrapper instead).
+    (Hypersim: 598 px, max_depth 20); ``focal`` overrides the render focal
+    (``PatchWrapper.from_adapter(..., focal=...)`` hands it here; the wrapper renders at it).
     Output (b, h, w) metric z-depth; sides multiples of 14; pad value the ImageNet mean.
     """
 
@@ -81,7 +81,7 @@ class DepthAnythingV2Adapter(DepthAdapter):
                              f"got {domain!r}")
         preset_focal, preset_max = DEPTH_ANYTHING_V2_DOMAINS[domain]
         self.domain = domain
-        self.render_focal = _check_focal(focal) or preset_focal
+        self.render_focal = check_focal(focal) or preset_focal
         self.max_depth = float(getattr(model, "max_depth", preset_max))
         other = [d for d, (_, m) in DEPTH_ANYTHING_V2_DOMAINS.items() if d != domain and m == self.max_depth]
         if focal is None and other:
@@ -94,7 +94,7 @@ class DepthAnythingV2Adapter(DepthAdapter):
                                 camera_input=False)
 
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
-        x = _normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.stride, self.name)  # asserted upstream
+        x = normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.stride, self.name)  # asserted upstream
         try:
             out = self.model(x)
         except Exception as exc:
@@ -103,14 +103,7 @@ class DepthAnythingV2Adapter(DepthAdapter):
                                    "DINOv2 attention calls xformers whenever xformers is installed, without a device "
                                    "check: run the model on CUDA, or in an environment without xformers") from exc
             raise
-        if not isinstance(out, torch.Tensor):
-            raise TypeError(f"depth_anything_v2: the model must return a (b, h, w) tensor, got {type(out).__name__}")
-        if out.ndim == 4 and out.shape[1] == 1:
-            out = out[:, 0]
-        if tuple(out.shape) != (x.shape[0], *x.shape[-2:]):
-            raise ValueError(f"depth_anything_v2: the model returned {tuple(out.shape)} for an input {tuple(x.shape)}; "
-                             "expected (b, h, w)")
-        return TrainOutput(out.to(images.device).float())
+        return TrainOutput(depth_map(out, x, self.name, "(b, h, w)").to(images.device))
 
     def extra_repr(self) -> str:
         return f"domain={self.domain!r}, render_focal={self.render_focal}, max_depth={self.max_depth:g}"

@@ -35,8 +35,8 @@ import torch
 from patchwrap.constraints import InputConstraints
 from patchwrap.registry import register_adapter
 
+from ._common import check_focal, depth_map, normalised
 from .base import DepthAdapter, TrainOutput
-from .newcrfs import _check_focal, _normalised
 
 __all__ = ["DPTAdapter", "DPT_DOMAINS"]
 
@@ -54,8 +54,8 @@ class DPTAdapter(DepthAdapter):
     """DPT's ``DPTDepthModel`` (or any model with its API) in the core contract.
 
     ``domain``: ``"kitti"`` (render focal 721.5 px, scale 0.00006016, shift 0.00579) or ``"nyu"``
-    (518.8579 px, 0.000305, 0.1378); ``focal`` overrides the render focal (through
-    ``PatchWrapper.from_adapter`` an option named ``focal`` goes to the wrapper instead).
+    (518.8579 px, 0.000305, 0.1378); ``focal`` overrides the render focal
+    (``PatchWrapper.from_adapter(..., focal=...)`` hands it here; the wrapper renders at it).
     ``output="depth"`` (default): the model was built with ``invert=True`` and returns metres;
     ``output="inverse_depth"``: the model returns the head's map y and the adapter computes
     z = 1 / max(scale y + shift, 1e-8) with ``scale`` / ``shift`` (default: the domain's).
@@ -83,7 +83,7 @@ class DPTAdapter(DepthAdapter):
             raise ValueError(f"dpt: output must be 'depth' or 'inverse_depth', got {output!r}")
         preset_focal, preset_scale, preset_shift = DPT_DOMAINS[domain]
         self.domain = domain
-        self.render_focal = _check_focal(focal) or preset_focal
+        self.render_focal = check_focal(focal) or preset_focal
         self.output = output
         self.scale = float(preset_scale if scale is None else scale)
         self.shift = float(preset_shift if shift is None else shift)
@@ -108,16 +108,10 @@ class DPTAdapter(DepthAdapter):
         return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=DPT_MEAN, camera_input=False)
 
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
-        x = _normalised(images, self.model, DPT_MEAN, DPT_STD, self.constraints.stride, self.name)
+        x = normalised(images, self.model, DPT_MEAN, DPT_STD, self.constraints.stride, self.name)
         with self._forward_lock:
             out = self.model(x)
-        if not isinstance(out, torch.Tensor):
-            raise TypeError(f"dpt: the model must return a (b, h, w) tensor, got {type(out).__name__}")
-        if out.ndim == 4 and out.shape[1] == 1:
-            out = out[:, 0]
-        if tuple(out.shape) != (x.shape[0], *x.shape[-2:]):
-            raise ValueError(f"dpt: the model returned {tuple(out.shape)} for an input {tuple(x.shape)}; expected (b, h, w)")
-        out = out.float()
+        out = depth_map(out, x, self.name, "(b, h, w)")
         if self.output == "inverse_depth":
             out = 1.0 / torch.clamp(self.scale * out + self.shift, min=1e-8)
         return TrainOutput(out.to(images.device))

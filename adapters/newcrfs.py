@@ -24,7 +24,6 @@ needs mmcv and is not installed there).
 
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Any, ClassVar, Literal, Optional
 
@@ -33,49 +32,13 @@ import torch
 from patchwrap.constraints import InputConstraints
 from patchwrap.registry import register_adapter
 
+from ._common import IMAGENET_MEAN, IMAGENET_STD, check_focal, depth_map, normalised
 from .base import DepthAdapter, TrainOutput
 
 __all__ = ["NeWCRFsAdapter", "NEWCRFS_DOMAINS"]
 
 #: domain -> (training focal in px, max_depth in m) of the released models.
 NEWCRFS_DOMAINS: dict[str, tuple[float, float]] = {"kitti": (715.0, 80.0), "nyu": (518.8579, 10.0)}
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-def _check_focal(focal: Optional[float]) -> Optional[float]:
-    if focal is None:
-        return None
-    if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
-        raise ValueError(f"focal must be a finite number of pixels > 0, got {focal!r}")
-    return float(focal)
-
-
-def _first_tensor(model: Any) -> Optional[torch.Tensor]:
-    if isinstance(model, torch.nn.Module):
-        for t in model.parameters():
-            return t
-        for t in model.buffers():
-            return t
-    return None
-
-
-def _normalised(images: torch.Tensor, model: Any, mean: tuple[float, ...], std: tuple[float, ...],
-                stride: int, family: str) -> torch.Tensor:
-    """RGB in [0, 1] (b, 3, h, w) -> the family's normalised input, on the model's device and dtype."""
-    if images.ndim != 4 or images.shape[1] != 3:
-        raise ValueError(f"{family}: images must be (b, 3, h, w) RGB in [0, 1], got {tuple(images.shape)}")
-    h, w = images.shape[-2:]
-    if h % stride or w % stride:
-        raise ValueError(f"{family}: input sides must be multiples of {stride}, got {h}x{w} "
-                         "(PatchWrapper plans such sizes from the adapter's constraints)")
-    ref = _first_tensor(model)
-    device = ref.device if ref is not None else images.device
-    dtype = ref.dtype if ref is not None and ref.is_floating_point() else torch.float32
-    x = images.to(device=device, dtype=torch.float32)
-    m = torch.tensor(mean, dtype=torch.float32, device=device).view(1, 3, 1, 1)
-    s = torch.tensor(std, dtype=torch.float32, device=device).view(1, 3, 1, 1)
-    return ((x - m) / s).to(dtype)
 
 
 @register_adapter("newcrfs")
@@ -84,9 +47,8 @@ class NeWCRFsAdapter(DepthAdapter):
 
     ``domain`` picks the released model's training camera: ``"kitti"`` (render focal 715 px,
     max_depth 80) or ``"nyu"`` (518.8579 px, max_depth 10); ``focal`` overrides the render focal
-    (a model fine-tuned on another camera). Through ``PatchWrapper.from_adapter`` an option named
-    ``focal`` goes to the wrapper (the patch focal f'), not here: build the adapter directly to
-    change its render focal for ``method="full"``.
+    (a model fine-tuned on another camera); ``PatchWrapper.from_adapter(..., focal=...)`` hands it
+    here, and the wrapper renders patches at it.
 
     Output: (b, h, w) metric z-depth of the patch camera. No resize, no padding here: the core
     renders patches at the render focal and at multiples of 32 (pad value = the ImageNet mean,
@@ -106,7 +68,7 @@ class NeWCRFsAdapter(DepthAdapter):
             raise ValueError(f"newcrfs: domain must be one of {', '.join(NEWCRFS_DOMAINS)}, got {domain!r}")
         preset_focal, preset_max = NEWCRFS_DOMAINS[domain]
         self.domain = domain
-        self.render_focal = _check_focal(focal) or preset_focal
+        self.render_focal = check_focal(focal) or preset_focal
         self.max_depth = float(getattr(model, "max_depth", preset_max))
         other = [d for d, (_, m) in NEWCRFS_DOMAINS.items() if d != domain and m == self.max_depth]
         if focal is None and other:
@@ -119,16 +81,9 @@ class NeWCRFsAdapter(DepthAdapter):
                                 camera_input=False)
 
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
-        x = _normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.constraints.stride, self.name)
-        out = self.model(x)
-        if not isinstance(out, torch.Tensor):
-            raise TypeError(f"newcrfs: the model must return a (b, 1, h, w) tensor, got {type(out).__name__}")
-        if out.ndim == 4 and out.shape[1] == 1:
-            out = out[:, 0]
-        if tuple(out.shape) != (x.shape[0], *x.shape[-2:]):
-            raise ValueError(f"newcrfs: the model returned {tuple(out.shape)} for an input {tuple(x.shape)}; "
-                             "expected (b, 1, h, w) depth")
-        return TrainOutput(out.to(images.device).float())
+        x = normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.constraints.stride, self.name)
+        out = depth_map(self.model(x), x, self.name, "(b, 1, h, w)")
+        return TrainOutput(out.to(images.device))
 
     def extra_repr(self) -> str:
         return f"domain={self.domain!r}, render_focal={self.render_focal}, max_depth={self.max_depth:g}"

@@ -459,10 +459,10 @@ def test_input_goes_to_the_model_dtype_and_bad_sizes_are_refused(family):
 
 def test_inputs_follow_the_model_to_its_device_and_dtype():
     """The adapters feed the model on the device and in the dtype of its parameters (whatever the images')."""
-    from adapters.newcrfs import _normalised
+    from adapters._common import normalised
 
     model = nn.Conv2d(3, 1, 1).to(device="meta", dtype=torch.float16)
-    x = _normalised(torch.rand(1, 3, 14, 28), model, *IMAGENET, 14, "test")
+    x = normalised(torch.rand(1, 3, 14, 28), model, *IMAGENET, 14, "test")
     assert x.device.type == "meta" and x.dtype == torch.float16
 
 
