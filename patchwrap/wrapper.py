@@ -180,7 +180,8 @@ class PatchWrapper:
     The model is called as ``model(images, K_patches)`` with images (b, 3, h, w) float32 RGB in
     [0, 1] and K_patches (b, 3, 3) float32 on its device, and returns (b, h, w) / (b, 1, h, w) metric
     z-depth of the patch camera, or a dict with ``"depth"`` and optionally ``"confidence"``. A callable
-    taking one argument gets images only. ``method`` is ``"warp"`` (rotated patch cameras, the seed
+    taking one argument gets images only. A model that is not an adapter (``adapters.DepthAdapter``)
+    runs through the ``callable`` adapter with ``constraints``. ``method`` is ``"warp"`` (rotated patch cameras, the seed
     paper's method), ``"crop"`` or ``"full"`` (the whole image through the same path: the baseline).
     """
 
@@ -217,6 +218,10 @@ class PatchWrapper:
             method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows, padding=padding,
             rotation=rotation, batch_size=batch_size, weight=weight, dtype=dtype, invalid_depth=invalid_depth,
         )
+        if getattr(model, "constraints", None) is None or not callable(getattr(model, "forward_train", None)):
+            from adapters.callable import CallableAdapter  # a bare callable runs through the `callable` adapter
+
+            model = CallableAdapter(model, constraints)
         self.model = model
         self.constraints = constraints
         self.device = torch.device(device) if device is not None else _model_device(model)

@@ -53,3 +53,14 @@ def test_crop_warns_when_the_model_needs_another_focal():
         warnings.simplefilter("always")
         wrapper.plan((128, 384), K)
     assert any("1.50 times off" in str(w.message) for w in caught)
+
+
+def test_a_bare_callable_runs_through_the_callable_adapter():
+    from adapters import CallableAdapter
+
+    net = TinyNet()
+    wrapper = PatchWrapper(net, patch_size=(96, 160))
+    assert isinstance(wrapper.model, CallableAdapter) and wrapper.model.model is net
+    from_registry = PatchWrapper.from_adapter("callable", net, patch_size=(96, 160))
+    image = torch.rand(3, 128, 384)
+    assert torch.equal(wrapper.predict(image, K).depth, from_registry.predict(image, K).depth)
