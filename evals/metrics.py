@@ -1,0 +1,140 @@
+"""Standard monocular-depth metrics, evaluation crops and image regions (DESIGN.md, "Evaluation").
+
+Per image, over the pixels where the ground truth is in (min_depth, max_depth) AND the prediction is
+valid AND inside the crop; valid predictions are clamped to [min_depth, max_depth]. Datasets are
+scored by averaging per-image values (the convention of the standard evaluation code) or, on
+request, by pooling pixels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Literal, Optional, Union
+
+import numpy as np
+import torch
+
+__all__ = ["METRIC_KEYS", "depth_metrics", "aggregate", "crop_mask", "region_masks", "scored_pixels", "Crop"]
+
+METRIC_KEYS = ("d1", "d2", "d3", "abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "log10")
+Crop = Optional[Literal["garg", "eigen", "nyu_eigen", "kb"]]
+
+ArrayLike = Union[np.ndarray, torch.Tensor]
+
+
+def _numpy(x: ArrayLike, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    if not isinstance(x, np.ndarray):
+        raise TypeError(f"{name} must be an (H, W) numpy array or tensor, got {type(x).__name__}")
+    if x.ndim != 2:
+        raise ValueError(f"{name} must be (H, W), got shape {x.shape}")
+    return x
+
+
+def crop_mask(shape: tuple[int, int], crop: Crop) -> np.ndarray:
+    """Boolean (H, W) mask of a standard evaluation crop; bounds truncated with int() and sliced [a:b).
+
+    ``"garg"``: rows 0.40810811 H : 0.99189189 H, cols 0.03594771 W : 0.96405229 W; ``"eigen"``: rows
+    0.3324324 H : 0.91351351 H, same cols (375x1242: Garg 153:371, 44:1197; Eigen 124:342); ``"nyu_eigen"``:
+    rows 45:471, cols 41:601 (640x480 images); ``"kb"``: KITTI's 352 x 1216 benchmark crop at
+    top = H - 352, left = (W - 1216) // 2; None: everything.
+    """
+    H, W = shape
+    mask = np.zeros((H, W), dtype=bool)
+    if crop is None:
+        mask[:] = True
+    elif crop in ("garg", "eigen"):
+        r0, r1 = (0.40810811, 0.99189189) if crop == "garg" else (0.3324324, 0.91351351)
+        mask[int(r0 * H):int(r1 * H), int(0.03594771 * W):int(0.96405229 * W)] = True
+    elif crop == "nyu_eigen":
+        mask[45:471, 41:601] = True
+    elif crop == "kb":
+        top, left = H - 352, (W - 1216) // 2
+        if top < 0 or left < 0:
+            raise ValueError(f"the KB crop needs an image of at least 352x1216, got {H}x{W}")
+        mask[top:top + 352, left:left + 1216] = True
+    else:
+        raise ValueError(f"crop must be 'garg', 'eigen', 'nyu_eigen', 'kb' or None, got {crop!r}")
+    return mask
+
+
+def region_masks(shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    """The left, centre and right thirds of an (H, W) image (seed paper, table 2), as boolean masks."""
+    H, W = shape
+    edges = [0, W // 3, (2 * W) // 3, W]
+    out = {}
+    for name, a, b in zip(("left", "centre", "right"), edges[:-1], edges[1:]):
+        m = np.zeros((H, W), dtype=bool)
+        m[:, a:b] = True
+        out[name] = m
+    return out
+
+
+def scored_pixels(pred: ArrayLike, gt: ArrayLike, valid: Optional[ArrayLike] = None, *, min_depth: float = 1e-3,
+                  max_depth: float = 80.0, crop: Crop = None, region: Optional[np.ndarray] = None) -> np.ndarray:
+    """The (H, W) mask of pixels a metric is computed on."""
+    p, g = _numpy(pred, "pred"), _numpy(gt, "gt")
+    if p.shape != g.shape:
+        raise ValueError(f"pred {p.shape} and gt {g.shape} must have the same shape")
+    v = (np.isfinite(p) & (p > 0)) if valid is None else _numpy(valid, "valid").astype(bool)
+    mask = v & np.isfinite(g) & (g > min_depth) & (g < max_depth) & crop_mask(g.shape, crop)
+    if region is not None:
+        mask &= region
+    return mask
+
+
+def _values(p: np.ndarray, g: np.ndarray) -> dict[str, float]:
+    thresh = np.maximum(p / g, g / p)
+    e = np.log(p) - np.log(g)
+    return {
+        "d1": float(np.mean(thresh < 1.25)),
+        "d2": float(np.mean(thresh < 1.25 ** 2)),
+        "d3": float(np.mean(thresh < 1.25 ** 3)),
+        "abs_rel": float(np.mean(np.abs(p - g) / g)),
+        "sq_rel": float(np.mean((p - g) ** 2 / g)),
+        "rmse": float(np.sqrt(np.mean((p - g) ** 2))),
+        "rmse_log": float(np.sqrt(np.mean(e ** 2))),
+        "silog": float(100.0 * np.sqrt(max(np.mean(e ** 2) - np.mean(e) ** 2, 0.0))),
+        "log10": float(np.mean(np.abs(np.log10(p) - np.log10(g)))),
+    }
+
+
+def depth_metrics(pred: ArrayLike, gt: ArrayLike, valid: Optional[ArrayLike] = None, *, min_depth: float = 1e-3,
+                  max_depth: float = 80.0, crop: Crop = None, region: Optional[np.ndarray] = None) -> dict[str, float]:
+    """The standard metrics of one image (keys ``METRIC_KEYS``, plus ``pixels``, the count scored).
+
+    ``valid`` is the prediction's mask (default: pred > 0 and finite). ``silog`` is the metric
+    100 sqrt(mean e^2 - (mean e)^2), e = log z - log z*, not the training loss. With no pixel to
+    score every metric is NaN and ``pixels`` is 0.
+    """
+    mask = scored_pixels(pred, gt, valid, min_depth=min_depth, max_depth=max_depth, crop=crop, region=region)
+    n = int(mask.sum())
+    if n == 0:
+        return {**{k: float("nan") for k in METRIC_KEYS}, "pixels": 0}
+    p = np.clip(_numpy(pred, "pred")[mask].astype(np.float64), min_depth, max_depth)
+    g = _numpy(gt, "gt")[mask].astype(np.float64)
+    return {**_values(p, g), "pixels": n}
+
+
+def aggregate(per_image: Iterable[Mapping[str, float]], *, pooled: Optional[Iterable[tuple[np.ndarray, np.ndarray]]] = None
+              ) -> dict[str, float]:
+    """Mean of per-image metrics over images that scored at least one pixel (the standard convention).
+
+    ``pooled``: instead, (pred values, gt values) pairs of already-masked, clamped pixels, scored as
+    one set. ``images`` counts the images averaged, ``pixels`` the pixels scored in all.
+    """
+    if pooled is not None:
+        pairs = list(pooled)
+        if not pairs or not sum(len(p) for p, _ in pairs):
+            return {**{k: float("nan") for k in METRIC_KEYS}, "images": len(pairs), "pixels": 0}
+        p = np.concatenate([np.asarray(a, np.float64) for a, _ in pairs])
+        g = np.concatenate([np.asarray(b, np.float64) for _, b in pairs])
+        return {**_values(p, g), "images": len(pairs), "pixels": int(len(p))}
+    rows = [r for r in per_image if r.get("pixels", 1) > 0]
+    if not rows:
+        return {**{k: float("nan") for k in METRIC_KEYS}, "images": 0, "pixels": 0}
+    out = {k: float(np.mean([r[k] for r in rows])) for k in METRIC_KEYS}
+    out["images"] = len(rows)
+    out["pixels"] = int(sum(r.get("pixels", 0) for r in rows))
+    return out
