@@ -1,0 +1,107 @@
+"""evals.datasets: every reader on small files written in its real layout, and the manifests of ../shared/data."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from conftest import SHARED_DATA, require_data
+
+from evals.datasets import NYU_K, Cityscapes, KITTIEigen, ManifestDataset, NYUv2
+
+RGB = (np.arange(4 * 6 * 3) % 256).astype(np.uint8).reshape(4, 6, 3)
+
+
+def write_rgb(path, rgb=RGB):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def write_u16(path, values):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), np.asarray(values, np.uint16))
+
+
+def test_kitti_eigen_layout(tmp_path):
+    raw, gt = tmp_path / "raw", tmp_path / "depth"
+    drive = "2011_09_26_drive_0002_sync"
+    write_rgb(raw / "2011_09_26" / drive / "image_02" / "data" / "0000000069.png")
+    write_rgb(raw / "2011_09_26" / drive / "image_02" / "data" / "0000000070.png")
+    (raw / "2011_09_26" / "calib_cam_to_cam.txt").write_text(
+        "calib_time: 09-Jan-2012\nP_rect_02: 7.215377e+02 0 6.095593e+02 4.485728e+01 0 7.215377e+02 1.728540e+02 "
+        "2.163791e-01 0 0 1 2.745884e-03\n")
+    depth = np.zeros((4, 6), np.uint16)
+    depth[1, 2] = 256
+    write_u16(gt / "val" / drive / "proj_depth" / "groundtruth" / "image_02" / "0000000069.png", depth)
+    split = tmp_path / "eigen_test_files.txt"
+    split.write_text(f"2011_09_26/{drive}/image_02/data/0000000069.png x 721.5377\n"
+                     f"2011_09_26/{drive} 70 l\n")
+    ds = KITTIEigen(raw, gt, split)
+    assert len(ds) == 1 and ds.skipped == [f"{drive}/0000000070"]
+    item = ds[0]
+    assert item["depth"][1, 2] == 1.0 and item["depth"].sum() == 1.0  # 256 -> 1.0 m
+    assert np.array_equal(item["image"], RGB)
+    assert item["K"][0, 0] == pytest.approx(721.5377) and item["K"][1, 2] == pytest.approx(172.854)
+
+
+def test_nyu_bts_layout(tmp_path):
+    write_rgb(tmp_path / "bathroom" / "rgb_00045.jpg")
+    write_u16(tmp_path / "bathroom" / "sync_depth_00045.png", np.full((4, 6), 1000))
+    write_rgb(tmp_path / "bathroom" / "rgb_00046.jpg")  # no depth: skipped
+    ds = NYUv2(tmp_path)
+    assert len(ds) == 1 and ds.skipped == ["bathroom/rgb_00046.jpg"]
+    item = ds[0]
+    assert (item["depth"] == 1.0).all()  # 1000 -> 1.0 m
+    assert np.array_equal(item["K"], NYU_K)
+    (tmp_path / "split.txt").write_text("bathroom/rgb_00045.jpg bathroom/sync_depth_00045.png 518.8579\n")
+    assert len(NYUv2(tmp_path, tmp_path / "split.txt")) == 1
+
+
+def test_cityscapes_layout(tmp_path):
+    name = "frankfurt_000000_000294"
+    write_rgb(tmp_path / "leftImg8bit" / "val" / "frankfurt" / f"{name}_leftImg8bit.png")
+    disp = np.array([[257, 0, 1, 513, 2, 257]] * 4)
+    write_u16(tmp_path / "disparity" / "val" / "frankfurt" / f"{name}_disparity.png", disp)
+    cam = {"extrinsic": {"baseline": 0.209313}, "intrinsic": {"fx": 2262.52, "fy": 2265.30, "u0": 1096.98, "v0": 513.137}}
+    path = tmp_path / "camera" / "val" / "frankfurt" / f"{name}_camera.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(cam))
+    item = Cityscapes(tmp_path, "val")[0]
+    bf = 0.209313 * 2262.52
+    assert item["depth"][0, 0] == pytest.approx(bf)  # p = 257: d = 1 -> baseline fx metres
+    assert item["depth"][0, 3] == pytest.approx(bf / 2)  # p = 513: d = 2
+    assert item["depth"][0, 1] == 0 and item["depth"][0, 2] == 0  # p <= 1: invalid
+    assert item["depth"][0, 4] == pytest.approx(bf * 256)  # p = 2: d = 1/256
+    assert item["K"][0, 2] == pytest.approx(1096.98)
+
+
+def test_missing_and_unreadable_files_name_the_path(tmp_path):
+    with pytest.raises(FileNotFoundError, match="manifest"):
+        ManifestDataset(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps([{"image": "a.png", "depth": "a_d.png", "depth_scale": 256,
+                                                        "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}]))
+    ds = ManifestDataset(tmp_path)
+    with pytest.raises(FileNotFoundError, match="a.png"):
+        ds[0]
+    (tmp_path / "a.png").write_text("not an image")
+    with pytest.raises(ValueError, match="cannot read image .*a.png"):
+        ds[0]
+    with pytest.raises(FileNotFoundError, match="Cityscapes images not found"):
+        Cityscapes(tmp_path, "val")
+
+
+@pytest.mark.parametrize("name", ["kitti_raw", "kitti_object", "nuscenes", "nyu"])
+def test_manifest_dataset_reads_every_shared_manifest(name):
+    folder = require_data(name)
+    ds = ManifestDataset(folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert len(ds) == len(manifest) > 0
+    for item, entry in zip(ds, manifest):
+        raw = cv2.imread(str(SHARED_DATA / name / entry["depth"]), cv2.IMREAD_UNCHANGED)
+        assert item["image"].shape[:2] == item["depth"].shape == raw.shape
+        assert item["image"].dtype == np.uint8 and item["depth"].dtype == np.float32
+        np.testing.assert_allclose(item["depth"], raw / entry["depth_scale"], rtol=1e-6)
+        assert (item["depth"] > 0).any()
+        np.testing.assert_allclose(item["K"], entry["K"])
