@@ -2,7 +2,8 @@
 
 ``patchwrap predict IMAGE... --model module:factory [--adapter NAME] (--K ... | --calib FILE)`` runs a
 depth model patch by patch on images or folders of images; ``patchwrap predict --demo`` on a
-generated scene with exact depth; ``patchwrap adapters`` lists the registered adapters.
+generated scene with exact depth; ``patchwrap eval DATA`` compares full / crop / warp on a data set;
+``patchwrap adapters`` lists the registered adapters.
 """
 
 from __future__ import annotations
@@ -131,7 +132,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
     p.add_argument("--out", type=Path, default=Path("outputs/predict"), help="output folder")
     sub.add_parser("adapters", help="list the registered adapters and their default constraints")
+    e = sub.add_parser("eval", help="score full / crop / warp of one model on a data set (a manifest.json folder)")
+    e.add_argument("data", type=Path, help="folder with manifest.json (or the file itself)")
+    e.add_argument("--model", required=True, help="model factory as module:factory")
+    e.add_argument("--adapter", default=None)
+    e.add_argument("--checkpoint", type=Path, default=None)
+    e.add_argument("--constraints", type=str, default=None)
+    e.add_argument("--methods", default="full,crop,warp", help="comma-separated methods to compare")
+    e.add_argument("--patch-size", type=_parse_size, default=None, help="HxW for crop and warp")
+    e.add_argument("--num-patches", type=int, default=None)
+    e.add_argument("--focal", type=float, default=None, help="patch focal f' for warp")
+    e.add_argument("--crop", choices=["garg", "eigen", "nyu_eigen", "kb"], default=None, help="evaluation crop")
+    e.add_argument("--min-depth", type=float, default=1e-3)
+    e.add_argument("--max-depth", type=float, default=80.0)
+    e.add_argument("--figures", type=int, default=2, help="images that get a qualitative figure")
+    e.add_argument("--batch-size", type=int, default=16)
+    e.add_argument("--device", default=None)
+    e.add_argument("--out", type=Path, default=Path("outputs/eval"))
     return parser
+
+
+def run_eval(args: argparse.Namespace) -> dict:
+    from evals.datasets import ManifestDataset
+    from evals.evaluate import evaluate
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in ("full", "crop", "warp")]
+    if not methods or bad:
+        raise ValueError(f"--methods must list full, crop and/or warp, got {args.methods!r}")
+    wrappers = {}
+    for m in methods:
+        ns = argparse.Namespace(**vars(args))
+        ns.method, ns.rows, ns.padding, ns.rotation = m, 1, 0.0, "upright"
+        if m == "full":
+            ns.patch_size = ns.num_patches = ns.focal = None
+        elif m == "crop":
+            ns.focal = None
+        wrappers[m] = _wrapper(ns)
+    dataset = ManifestDataset(args.data)
+    return evaluate(wrappers, dataset, args.out, min_depth=args.min_depth, max_depth=args.max_depth, crop=args.crop,
+                    figures=args.figures)
 
 
 def _wrapper(args: argparse.Namespace) -> PatchWrapper:
@@ -236,6 +276,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.command == "adapters":
             for name, doc, constraints in list_adapter_rows():
                 print(f"{name:<20} {doc}\n{'':<20} constraints: {constraints}")
+            return 0
+        if args.command == "eval":
+            summary = run_eval(args)
+            print(summary["report"])
+            print(f"{summary['images']} images in {summary['seconds']:.1f} s; wrote {args.out}/report.md, summary.json, "
+                  "per_image.csv, per_image.jsonl, figure_*.png")
             return 0
         summary = run_predict(args)
     except (ValueError, TypeError) as exc:
