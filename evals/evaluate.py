@@ -146,7 +146,8 @@ def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequenc
 
 
 def _figure(path: Path, item: Mapping[str, Any], preds: Mapping[str, Any], gt: np.ndarray, max_depth: float) -> None:
-    """Image with each layout drawn, ground truth, and per method its depth and abs-rel error (one colour scale)."""
+    """Image and ground truth, then per method: its patch layout drawn on the image, its depth (the ground
+    truth's colour scale) and its abs-rel error map (bright = large)."""
     import cv2
 
     batch, _, _ = check_image(item["image"], "image")
@@ -166,7 +167,8 @@ def _figure(path: Path, item: Mapping[str, Any], preds: Mapping[str, Any], gt: n
     panels = [rgb, shared(gt, valid_gt)]
     for p in preds.values():
         depth, valid = np.asarray(p.depth), np.asarray(p.valid)
-        panels.append(draw_layout(shared(depth, valid), [c.footprint() for c in p.layout.patches]))
+        panels.append(draw_layout(rgb, [c.footprint() for c in p.layout.patches], color=(255, 255, 0)))
+        panels.append(shared(depth, valid))
         err = np.zeros_like(gt)
         both = valid & valid_gt
         err[both] = np.abs(depth[both] - gt[both]) / gt[both]
