@@ -102,11 +102,6 @@ class Intrinsics:
             raise ValueError(f"width must be a positive integer, got {width!r}")
         return Intrinsics(self.fx, self.fy, width - 1 - self.cx, self.cy)
 
-    def horizontal_fov_deg(self, width: int) -> float:
-        """Horizontal field of view of an image of that width, in degrees."""
-        left = math.atan((self.cx + 0.5) / self.fx)
-        right = math.atan((width - 0.5 - self.cx) / self.fx)
-        return math.degrees(left + right)
 
 
 def _as_float64(value: Any, name: str) -> np.ndarray:

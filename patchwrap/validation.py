@@ -18,13 +18,11 @@ __all__ = [
     "check_layout_options",
     "check_image",
     "METHODS",
-    "WEIGHTS",
     "ROTATIONS",
 ]
 
 METHODS = ("warp", "crop", "full")
 ROTATIONS = ("upright", "paper")
-WEIGHTS = ("gaussian", "uniform")
 
 
 def check_intrinsics(K: Any, name: str = "K") -> np.ndarray:
