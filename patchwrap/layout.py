@@ -28,7 +28,8 @@ from .geometry import (
 )
 from .model_input import plan_model_input
 
-__all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "coverage_mask", "enclosed_holes"]
+__all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "admissible", "coverage_mask",
+           "enclosed_holes"]
 
 Method = Literal["warp", "crop", "full"]
 
@@ -124,22 +125,27 @@ class PatchLayout:
 
 def make_patch(
     K_image: np.ndarray, center: tuple[float, float], size: tuple[int, int], *, method: Method = "warp",
-    focal: Optional[float] = None, rotation: Rotation = "upright",
+    focal: Optional[float] = None, rotation: Rotation = "upright", roll: float = 0.0,
 ) -> PatchCamera:
     """The patch camera of one patch centred at image point ``center``.
 
     Convention: warp patches get K_patch of DESIGN.md (principal point ((w-1)/2, (h-1)/2), focal
-    f', default the image fy) and R toward the centre; crop patches snap the centre so that the
-    patch's top-left pixel is the integer image pixel (x0, y0), with K_patch = K.cropped(x0, y0), R = I.
+    f', default the image fy) and R = R_z(roll) R_toward: ``roll`` (radians) turns the patch about its
+    optical axis after it is aimed at the centre (R_z(a) = [[cos a, -sin a, 0], [sin a, cos a, 0],
+    [0, 0, 1]]; with y down a positive roll turns the content clockwise on screen), a training
+    augmentation that keeps one resampling. Crop patches snap the centre so that the patch's top-left
+    pixel is the integer image pixel (x0, y0), with K_patch = K.cropped(x0, y0), R = I (no roll).
     """
     K_image = np.asarray(K_image, np.float64)
     h, w = size
     if method == "warp":
         f = float(K_image[1, 1]) if focal is None else float(focal)
         K_patch = patch_intrinsics(size, f)
-        R = rotation_toward(K_image, center, rotation)
+        R = _rotations_z(np.array([float(roll)]))[0] @ rotation_toward(K_image, center, rotation)
         return PatchCamera((float(center[0]), float(center[1])), (h, w), K_patch, R,
                            homography_image_to_patch(K_patch, R, K_image))
+    if roll != 0.0:
+        raise ValueError(f"roll needs method='warp' (a crop has R = I), got roll={roll!r} with method={method!r}")
     x0 = int(math.floor(center[0] - (w - 1) / 2 + 0.5))
     y0 = int(math.floor(center[1] - (h - 1) / 2 + 0.5))
     K_patch = Intrinsics.from_matrix(K_image).cropped(x0, y0).numpy()
@@ -181,8 +187,16 @@ class _Shape:
     rotation: Rotation
 
 
-def _patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: _Shape) -> np.ndarray:
-    """(M, 3, 3) maps patch pixels -> image pixels (H^-1) for M centres."""
+def _rotations_z(angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def _patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: _Shape,
+                    roll: Optional[np.ndarray] = None) -> np.ndarray:
+    """(M, 3, 3) maps patch pixels -> image pixels (H^-1) for M centres (and M rolls, radians)."""
     h, w = shape.size
     if shape.method == "crop":
         x0 = np.floor(centers[:, 0] - (w - 1) / 2 + 0.5)
@@ -192,6 +206,8 @@ def _patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: _Shape) -> 
         return M
     Kp_inv = np.linalg.inv(patch_intrinsics(shape.size, shape.focal))
     R = rotations_toward(K_image, centers, shape.rotation)
+    if roll is not None:
+        R = _rotations_z(np.asarray(roll, np.float64)) @ R
     return K_image @ np.transpose(R, (0, 2, 1)) @ Kp_inv
 
 
@@ -202,10 +218,32 @@ def _map(M: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return q[..., :2] / z[..., None], z
 
 
+def admissible(
+    K_image: np.ndarray, image_size: tuple[int, int], centers: np.ndarray, size: tuple[int, int], *,
+    method: Method = "warp", focal: Optional[float] = None, rotation: Rotation = "upright", padding: float = 0.0,
+    roll: Optional[np.ndarray] = None,
+) -> np.ndarray:
+    """Which of M patch centres (M, 2) (image pixels) are admissible for patches of ``size`` = (h, w): (M,) bool.
+
+    Convention: the layout's rule (DESIGN.md "Layout"): with ``padding`` 0 the footprint (the four
+    patch corners mapped into the image) lies inside [-0.5, W - 0.5] x [-0.5, H - 0.5] and in front of
+    the camera; with ``padding`` > 0 at most that fraction of the patch (a 12 x 12 grid of patch
+    points) falls outside. ``focal`` defaults to the image fy; ``roll`` (M,) radians as in ``make_patch``.
+    """
+    centers = np.asarray(centers, np.float64).reshape(-1, 2)
+    f = float(np.asarray(K_image)[1, 1]) if focal is None or method == "crop" else float(focal)
+    if roll is not None:
+        roll = np.broadcast_to(np.asarray(roll, np.float64), (len(centers),))
+        if method == "crop" and np.any(roll != 0):
+            raise ValueError("roll needs method='warp' (a crop has R = I)")
+    return _admissible(np.asarray(K_image, np.float64), image_size, centers,
+                       _Shape(method, (int(size[0]), int(size[1])), f, rotation), padding, roll)
+
+
 def _admissible(K_image: np.ndarray, image_size: tuple[int, int], centers: np.ndarray, shape: _Shape,
-                padding: float) -> np.ndarray:
+                padding: float, roll: Optional[np.ndarray] = None) -> np.ndarray:
     H_img, W_img = image_size
-    M = _patch_to_image(K_image, centers, shape)
+    M = _patch_to_image(K_image, centers, shape, roll if shape.method == "warp" else None)
     if padding <= 0:
         c = np.concatenate([patch_corners(shape.size), np.ones((4, 1))], axis=1)
         xy, z = _map(M, c)

@@ -221,3 +221,40 @@ def test_fixed_input_size_with_render_focal_plans_patches_of_that_size():
     assert plan_model_input(layout.patch_size, c).is_identity
     with pytest.raises(ValueError, match="exactly input_size"):
         plan_layout(KITTI_SIZE, KITTI_K, constraints=c, patch_size=(240, 320))
+
+
+def test_admissible_agrees_with_the_footprint_and_the_outside_fraction_of_each_rolled_patch():
+    from patchwrap.geometry import fraction_outside
+    from patchwrap.layout import admissible, make_patch
+
+    rng = np.random.default_rng(0)
+    centers = np.stack([rng.uniform(0, 1242, 300), rng.uniform(0, 375, 300)], 1)
+    rolls = rng.uniform(-0.2, 0.2, 300)
+    strict = admissible(KITTI_K, KITTI_SIZE, centers, (256, 384), roll=rolls)
+    padded = admissible(KITTI_K, KITTI_SIZE, centers, (256, 384), roll=rolls, padding=0.15)
+    assert 0 < strict.sum() < padded.sum() < 300
+    for c, r, ok, ok_pad in zip(centers, rolls, strict, padded):
+        p = make_patch(KITTI_K, tuple(c), (256, 384), roll=r)
+        corners = p.footprint()
+        inside = bool(np.all((corners >= -0.5 - 1e-6) & (corners <= np.array([1241.5, 374.5]) + 1e-6)))
+        assert ok == inside
+        outside = fraction_outside(p.H, (256, 384), KITTI_SIZE)
+        if abs(outside - 0.15) > 0.03:  # the 12 x 12 test grid and the 48 x 48 estimate agree away from the limit
+            assert ok_pad == (outside <= 0.15)
+    with pytest.raises(ValueError, match="roll"):
+        admissible(KITTI_K, KITTI_SIZE, centers[:2], (100, 100), method="crop", roll=[0.1, 0.0])
+    with pytest.raises(ValueError, match="roll"):
+        make_patch(KITTI_K, (600, 170), (100, 100), method="crop", roll=0.1)
+
+
+def test_roll_turns_the_patch_about_its_optical_axis():
+    from patchwrap.layout import make_patch
+
+    a = make_patch(KITTI_K, (900.0, 200.0), (200, 300))
+    b = make_patch(KITTI_K, (900.0, 200.0), (200, 300), roll=0.3)
+    d = np.linalg.inv(KITTI_K) @ np.array([900.0, 200.0, 1.0])
+    for p in (a, b):
+        r = p.R @ d
+        assert np.allclose(r[:2] / r[2], 0, atol=1e-12) and np.isclose(np.linalg.det(p.R), 1)
+    rel = b.R @ a.R.T
+    assert np.isclose(math.atan2(rel[1, 0], rel[0, 0]), 0.3) and np.allclose(rel[2], [0, 0, 1])

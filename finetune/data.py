@@ -1,0 +1,226 @@
+"""Training patches: random patch cameras over a depth data set, image and ground truth seen the same way.
+
+``PatchDataset`` turns any data set of the evaluation readers (items ``{"image": (H, W, 3) uint8, "depth":
+(H, W) metres, 0 = invalid, "K": (3, 3), "name"}``) into patches extracted exactly as at inference
+(DESIGN.md "Training data"): a centre drawn uniformly over the admissible ones (the layout's rule with its
+padding margin, so side views are drawn), colour bilinearly through H^-1, ground truth by z' = z r_z
+(splatted when sparse, ``patchwrap.extract_depth``). Augmentations keep that exact: a roll about the optical
+axis is composed into the patch rotation (one resampling), a horizontal flip mirrors the finished patch (a
+pixel permutation; the sample is then the patch of the mirrored image, whose K is ``K.flipped(W)``), colour
+jitter touches only colours. Every draw comes from a generator seeded by (seed, epoch, index): the same
+samples for any number of ``DataLoader`` workers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, Optional
+
+import numpy as np
+import torch
+
+from patchwrap.camera import Intrinsics
+from patchwrap.extract import extract_depth, extract_patch_batch
+from patchwrap.geometry import Rotation
+from patchwrap.layout import PatchCamera, PatchLayout, admissible, make_patch
+
+__all__ = ["PatchDataset", "PatchDraw", "TrainMethod"]
+
+TrainMethod = Literal["warp", "crop", "full"]
+
+_CANDIDATES = 256
+_TRIES = 16
+
+
+@dataclass(frozen=True)
+class PatchDraw:
+    """What one sample drew: image ``index`` in the base data set, the patch camera (``center`` in image
+    pixels, ``roll`` radians), whether the patch is mirrored, and the colour jitter (gamma, brightness,
+    per-channel gains)."""
+
+    index: int
+    patch: PatchCamera
+    roll: float
+    flip: bool
+    gamma: float
+    brightness: float
+    gains: tuple[float, float, float]
+
+
+class PatchDataset(torch.utils.data.Dataset):
+    """Random training patches of a depth data set, ``len = len(dataset) * patches_per_image``.
+
+    ``patch_size`` (h, w) is the patch the network sees (no resize follows, so it must already satisfy
+    the model's constraints); ``focal`` the patch focal f' (warp; default the image fy); ``method``
+    ``"warp"`` (rotated patch cameras), ``"crop"`` (integer-offset crops, f' = f) or ``"full"`` (the
+    whole image; ``patch_size`` must then be the image size or None). ``augment`` switches on the flip
+    (probability ``flip_probability``), the roll (uniform in +-``max_roll_deg``, warp only) and the
+    colour jitter (gamma, brightness and per-channel gains in 1 +- ``jitter``). ``fill`` is the RGB in
+    [0, 1] of patch pixels outside the image (the model's pad value); those pixels are not ``valid`` and
+    carry no ground truth.
+
+    A sample: ``image`` (3, h, w) float32 RGB in [0, 1], ``depth`` (h, w) float32 z-depth of the patch
+    camera (0 = invalid), ``valid`` (h, w) bool (patch pixel inside the image), ``K`` (3, 3) float32 K'
+    of the patch as fed (for camera-aware models), ``center`` (2,) the drawn centre in image pixels of
+    the unflipped image, ``roll``, ``flip``, ``index`` and ``name``.
+    """
+
+    def __init__(
+        self,
+        dataset: Sequence[dict[str, Any]],
+        *,
+        method: TrainMethod = "warp",
+        patch_size: Optional[tuple[int, int]] = None,
+        focal: Optional[float] = None,
+        patches_per_image: int = 1,
+        padding: float = 0.0,
+        rotation: Rotation = "upright",
+        augment: bool = True,
+        flip_probability: float = 0.5,
+        max_roll_deg: float = 5.0,
+        jitter: float = 0.1,
+        fill: Sequence[float] = (0.0, 0.0, 0.0),
+        seed: int = 0,
+        cache_size: int = 4,
+    ) -> None:
+        if not hasattr(dataset, "__getitem__") or not hasattr(dataset, "__len__"):
+            raise TypeError(f"dataset must be indexable with a length (an evals.datasets reader), got "
+                            f"{type(dataset).__name__}")
+        if len(dataset) == 0:
+            raise ValueError("dataset is empty: there is nothing to draw patches from")
+        if method not in ("warp", "crop", "full"):
+            raise ValueError(f"method must be 'warp', 'crop' or 'full', got {method!r}")
+        if method != "full":
+            if (patch_size is None or len(patch_size) != 2 or any(isinstance(v, bool) or int(v) != v or v < 1
+                                                                  for v in patch_size)):
+                raise ValueError(f"patch_size must be (h, w) positive integers for method={method!r}, got {patch_size!r}")
+            patch_size = (int(patch_size[0]), int(patch_size[1]))
+        if focal is not None and (method != "warp" or not (math.isfinite(focal) and focal > 0)):
+            raise ValueError(f"focal must be a positive number and needs method='warp', got {focal!r} with {method!r}")
+        if isinstance(patches_per_image, bool) or not isinstance(patches_per_image, int) or patches_per_image < 1:
+            raise ValueError(f"patches_per_image must be a positive integer, got {patches_per_image!r}")
+        if not 0.0 <= padding < 1.0:
+            raise ValueError(f"padding must be in [0, 1) (the largest fraction of a patch outside the image), got {padding!r}")
+        if not 0.0 <= flip_probability <= 1.0:
+            raise ValueError(f"flip_probability must be in [0, 1], got {flip_probability!r}")
+        if not 0.0 <= max_roll_deg < 90.0:
+            raise ValueError(f"max_roll_deg must be in [0, 90) degrees, got {max_roll_deg!r}")
+        if not 0.0 <= jitter < 1.0:
+            raise ValueError(f"jitter must be in [0, 1), got {jitter!r}")
+        if len(fill) != 3 or not all(0.0 <= float(c) <= 1.0 for c in fill):
+            raise ValueError(f"fill must be RGB in [0, 1], got {fill!r}")
+        self.dataset = dataset
+        self.method, self.patch_size, self.focal = method, patch_size, focal
+        self.patches_per_image, self.padding, self.rotation = patches_per_image, float(padding), rotation
+        self.augment, self.flip_probability = augment, float(flip_probability)
+        self.max_roll = math.radians(max_roll_deg) if method == "warp" else 0.0
+        self.jitter, self.fill, self.seed = float(jitter), tuple(float(c) for c in fill), int(seed)
+        self.epoch = 0
+        self._cache: OrderedDict[int, tuple[torch.Tensor, np.ndarray, np.ndarray, str]] = OrderedDict()
+        self._cache_size = cache_size
+
+    def __len__(self) -> int:
+        return len(self.dataset) * self.patches_per_image
+
+    def set_epoch(self, epoch: int) -> None:
+        """Draw the patches of ``epoch`` (call before each epoch, like ``DistributedSampler.set_epoch``)."""
+        self.epoch = int(epoch)
+
+    def _item(self, index: int) -> tuple[torch.Tensor, np.ndarray, np.ndarray, str]:
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        item = self.dataset[index]
+        rgb = np.asarray(item["image"])
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"dataset item {index}: image must be (H, W, 3) RGB, got {rgb.shape}")
+        image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)
+        image = image.float() / 255.0 if rgb.dtype == np.uint8 else image.float()
+        depth = np.asarray(item["depth"], np.float32)
+        if depth.shape != rgb.shape[:2]:
+            raise ValueError(f"dataset item {index}: depth {depth.shape} and image {rgb.shape[:2]} differ in size")
+        entry = (image, depth, Intrinsics.from_matrix(item["K"]).numpy(), str(item.get("name", index)))
+        self._cache[index] = entry
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return entry
+
+    def _rng(self, i: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, i]))
+
+    def draw(self, i: int) -> PatchDraw:
+        """The patch camera and augmentation of sample ``i`` in the current epoch (what ``__getitem__`` uses)."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"sample {i} out of range for {len(self)} samples")
+        index = i // self.patches_per_image
+        image, _, K, _ = self._item(index)
+        H_img, W_img = image.shape[-2:]
+        rng = self._rng(i)
+        # the same numbers are drawn whatever is switched on, so one setting never moves another's draws
+        u_flip, u_colour = rng.random(), rng.uniform(-1.0, 1.0, 5)
+        flip = bool(self.augment and u_flip < self.flip_probability)
+        if self.augment and self.jitter > 0:
+            gamma, brightness, *gains = (float(v) for v in 1.0 + self.jitter * u_colour)
+        else:
+            gamma, brightness, gains = 1.0, 1.0, [1.0, 1.0, 1.0]
+        if self.method == "full":
+            if self.patch_size is not None and tuple(self.patch_size) != (H_img, W_img):
+                raise ValueError(f"method='full' feeds the whole {H_img}x{W_img} image; patch_size {self.patch_size} "
+                                 "differs (leave it None)")
+            patch = make_patch(K, ((W_img - 1) / 2, (H_img - 1) / 2), (H_img, W_img), method="crop")
+            return PatchDraw(index, patch, 0.0, flip, gamma, brightness, tuple(gains))
+        h, w = self.patch_size
+        for _ in range(_TRIES):
+            centers = np.stack([rng.uniform(-0.5, W_img - 0.5, _CANDIDATES), rng.uniform(-0.5, H_img - 0.5, _CANDIDATES)], 1)
+            u_roll = rng.uniform(-1.0, 1.0, _CANDIDATES)
+            rolls = u_roll * self.max_roll if self.augment and self.max_roll > 0 else None
+            ok = admissible(K, (H_img, W_img), centers, (h, w), method=self.method, focal=self.focal,
+                            rotation=self.rotation, padding=self.padding, roll=rolls)
+            hits = np.flatnonzero(ok)
+            if len(hits):
+                k = int(hits[0])
+                roll = 0.0 if rolls is None else float(rolls[k])
+                patch = make_patch(K, (float(centers[k, 0]), float(centers[k, 1])), (h, w), method=self.method,
+                                   focal=self.focal, rotation=self.rotation, roll=roll)
+                return PatchDraw(index, patch, roll, flip, gamma, brightness, tuple(gains))
+        f = K[1, 1] if self.focal is None or self.method == "crop" else self.focal
+        raise ValueError(f"no admissible centre for {self.method} patches of {h}x{w} at f'={f:.1f} in the "
+                         f"{H_img}x{W_img} image {index} (padding {self.padding}): use a smaller patch_size, a "
+                         "smaller focal or a larger padding")
+
+    def layout(self, draw: PatchDraw) -> PatchLayout:
+        """The one-patch layout of a draw, for ``extract_patches`` / ``extract_depth``."""
+        image, _, K, _ = self._item(draw.index)
+        method = "full" if self.method == "full" else self.method
+        return PatchLayout(tuple(image.shape[-2:]), K, (draw.patch,), method, self.rotation, self.padding)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        d = self.draw(i)
+        image, depth, _, name = self._item(d.index)
+        layout = self.layout(d)
+        batch = extract_patch_batch(image.unsqueeze(0), [layout], fill=self.fill)
+        patch, valid = batch.patches[0], batch.valid[0]
+        gt = extract_depth(depth, layout).depth[0]
+        if d.gamma != 1.0 or d.brightness != 1.0 or d.gains != (1.0, 1.0, 1.0):
+            gains = torch.tensor(d.gains, dtype=patch.dtype).view(3, 1, 1)
+            jittered = (patch.clamp(0, 1) ** d.gamma * d.brightness * gains).clamp(0, 1)
+            fill = torch.tensor(self.fill, dtype=patch.dtype).view(3, 1, 1)
+            patch = torch.where(valid, jittered, fill)
+        K_patch = Intrinsics.from_matrix(d.patch.K)
+        if d.flip:
+            patch, valid, gt = patch.flip(-1), valid.flip(-1), gt.flip(-1)
+            K_patch = K_patch.flipped(patch.shape[-1])
+        return {
+            "image": patch.contiguous(),
+            "depth": gt.float().contiguous(),
+            "valid": valid.contiguous(),
+            "K": torch.as_tensor(K_patch.numpy(), dtype=torch.float32),
+            "center": torch.tensor(d.patch.center, dtype=torch.float64),
+            "roll": d.roll,
+            "flip": d.flip,
+            "index": d.index,
+            "name": name,
+        }
