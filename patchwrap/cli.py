@@ -3,13 +3,13 @@
 ``patchwrap predict IMAGE... --model module:factory [--adapter NAME] (--K ... | --calib FILE)`` runs a
 depth model patch by patch on images or folders of images; ``patchwrap predict --demo`` on a
 generated scene with exact depth; ``patchwrap eval DATA`` compares full / crop / warp on a data set;
-``patchwrap adapters`` lists the registered adapters.
+``patchwrap finetune CONFIG.yaml [--resume]`` fine-tunes a model on warped patches; ``patchwrap adapters``
+lists the registered adapters.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 import time
@@ -34,18 +34,9 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 def load_factory(spec: str) -> Any:
     """Import ``module:factory`` and call it with no arguments; returns the model it builds."""
-    if ":" not in spec:
-        raise ValueError(f"--model must be 'module:factory' (e.g. patchwrap.synthetic:distance_oracle), got {spec!r}")
-    module_name, attr = spec.split(":", 1)
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ValueError(f"--model: cannot import module {module_name!r}: {exc}") from None
-    factory = module
-    for part in attr.split("."):
-        if not hasattr(factory, part):
-            raise ValueError(f"--model: {module_name!r} has no attribute {attr!r}")
-        factory = getattr(factory, part)
+    from .registry import import_object
+
+    factory = import_object(spec, "--model")
     if not callable(factory):
         raise ValueError(f"--model: {spec!r} is not callable")
     return factory()
@@ -132,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
     p.add_argument("--out", type=Path, default=Path("outputs/predict"), help="output folder")
     sub.add_parser("adapters", help="list the registered adapters and their default constraints")
+    t = sub.add_parser("finetune", help="fine-tune a depth model on warped patches (a YAML or JSON config; "
+                                        "under torchrun: DDP)")
+    t.add_argument("config", type=Path, help="config file (see finetune.config and the README)")
+    t.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in the config's out_dir")
     e = sub.add_parser("eval", help="score full / crop / warp of one model on a data set (a manifest.json folder)")
     e.add_argument("data", type=Path, help="folder with manifest.json (or the file itself)")
     e.add_argument("--model", required=True, help="model factory as module:factory")
@@ -276,6 +271,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.command == "adapters":
             for name, doc, constraints in list_adapter_rows():
                 print(f"{name:<20} {doc}\n{'':<20} constraints: {constraints}")
+            return 0
+        if args.command == "finetune":
+            from finetune import train
+
+            weights = train(args.config, resume=args.resume)
+            print(f"fine-tuned weights: {weights}")
             return 0
         if args.command == "eval":
             summary = run_eval(args)

@@ -14,7 +14,8 @@ from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
-__all__ = ["ENTRY_POINT_GROUP", "register_adapter", "get_adapter", "list_adapters", "plugin_errors", "reload_plugins"]
+__all__ = ["ENTRY_POINT_GROUP", "register_adapter", "get_adapter", "list_adapters", "plugin_errors", "reload_plugins",
+           "import_object"]
 
 ENTRY_POINT_GROUP = "patchwrap.adapters"
 
@@ -111,3 +112,22 @@ def reload_plugins() -> None:
     _entry_points.clear()
     _errors.clear()
     _scan()
+
+
+def import_object(spec: str, what: str = "factory") -> Any:
+    """The object named by ``module:attr`` (``attr`` may be dotted), the entry-point syntax; ``what`` names
+    the option in errors."""
+    import importlib
+
+    if not isinstance(spec, str) or ":" not in spec:
+        raise ValueError(f"{what} must be 'module:factory' (a callable, e.g. patchwrap.synthetic:distance_oracle), got {spec!r}")
+    module_name, attr = spec.split(":", 1)
+    try:
+        obj = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"{what}: cannot import module {module_name!r}: {exc}") from None
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"{what}: {module_name!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    return obj
