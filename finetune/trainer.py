@@ -509,7 +509,8 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
                 "method": p.method, "patch_size": json.dumps(list(size)), "focal": json.dumps(focal)}
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "config.json", {"config": cfg.model_dump(mode="json"), "patch_size": list(size), "focal": focal,
+        write_json(out / "config.json", {"config": cfg.model_dump(mode="json", fallback=repr), "patch_size": list(size),
+                                         "focal": focal,
                                          "loss": repr(loss_fn), "total_steps": total_steps,
                                          "steps_per_epoch": steps_per_epoch, "processes": d.world,
                                          "global_batch": cfg.batch_size * d.world * cfg.accumulate})

@@ -82,15 +82,14 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 def test_a_short_fine_tuning_lowers_the_loss_and_beats_the_median_depth_on_an_unseen_frame(tmp_path):
     require_data("kitti_raw")
     cfg = config(tmp_path / "run", steps=None, epochs=4, checkpoint_every=None,
-                 patches={"size": [160, 256], "patches_per_image": 16, "padding": 0.1},
+                 patches={"size": [128, 192], "patches_per_image": 12, "padding": 0.1},
                  data={"train": {"kind": "manifest", "path": KITTI, "indices": [0, 1]},
                        "val": {"kind": "manifest", "path": KITTI, "indices": [2]}},
                  schedule={"name": "constant"}, batch_size=4)
-    cfg["model"]["kwargs"]["decoder_channels"] = [128, 64, 32, 16, 16]
     best = train(cfg)
     out = tmp_path / "run"
     log = _csv(out / "train_log.csv")
-    assert len(log) == 32
+    assert len(log) == 24
     first = np.mean([float(r["loss"]) for r in log[:4]])
     last = np.mean([float(r["loss"]) for r in log[-4:]])
     assert last < 0.75 * first, (first, last)
@@ -105,17 +104,18 @@ def test_a_short_fine_tuning_lowers_the_loss_and_beats_the_median_depth_on_an_un
     # the saved weights reproduce that number through the adapter, and carry the training focal
     from patchwrap import PatchWrapper
 
-    net = BaselineDepthNet("resnet18", decoder_channels=(128, 64, 32, 16, 16))
-    adapter = BaselineAdapter(net)
-    print(adapter.load_checkpoint(best))
+    adapter = BaselineAdapter(BaselineDepthNet("resnet18", decoder_channels=(64, 32, 16, 16, 8)))
+    assert adapter.load_checkpoint(best).ok
     assert adapter.render_focal == pytest.approx(float(item["K"][1, 1]))
-    pred = PatchWrapper(adapter, patch_size=(160, 256), padding=0.1).predict(item["image"], item["K"])
+    pred = PatchWrapper(adapter, patch_size=(128, 192), padding=0.1).predict(item["image"], item["K"])
     again = depth_metrics(pred.depth, item["depth"], pred.valid)["abs_rel"]
     assert again == pytest.approx(best_info["metrics"]["abs_rel"], rel=1e-4)
     metrics = _csv(out / "metrics.csv")
     assert [int(r["epoch"]) for r in metrics] == [0, 1, 2, 3] and "val_abs_rel" in metrics[0]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 32 and summary["seconds_per_step"] > 0
+    assert summary["steps"] == 24 and summary["seconds_per_step"] > 0
+    print(f"loss {first:.3f} -> {last:.3f}; unseen-frame AbsRel {best_info['metrics']['abs_rel']:.3f} vs constant "
+          f"{constant:.3f}; {summary['seconds_per_step']:.2f} s per step")
 
 
 def _csv(path: Path) -> list[dict]:
