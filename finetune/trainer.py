@@ -361,12 +361,15 @@ def _resolve_patches(cfg: TrainConfig, adapter: DepthAdapter, dataset) -> tuple[
     return (int(size[0]), int(size[1])), focal
 
 
-def _set_train_mode(model: nn.Module, freeze_norm: bool) -> None:
-    model.train()
-    if freeze_norm:
-        for m in model.modules():
-            if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                m.eval()
+def _set_train_mode(module: TrainForward, freeze_norm: bool, freeze_encoder: bool) -> None:
+    """Train mode, except batch norms under ``freeze_norm`` and the whole encoder under ``freeze_encoder``
+    (a frozen encoder keeps its running statistics too)."""
+    module.train()
+    adapter = module.adapter
+    for name, m in adapter.model.named_modules():
+        in_encoder = bool(name) and (name + ".").startswith(tuple(adapter.encoder_prefixes))
+        if (freeze_encoder and in_encoder) or (freeze_norm and isinstance(m, nn.modules.batchnorm._BatchNorm)):
+            m.eval()
 
 
 def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, device: torch.device) -> dict[str, float]:
@@ -537,7 +540,7 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
             patches, batch_size=cfg.batch_size, sampler=_SkipSampler(sampler, state["micro_in_epoch"] * cfg.batch_size),
             num_workers=cfg.num_workers, drop_last=True, generator=torch.Generator().manual_seed(cfg.seed + epoch),
             pin_memory=device.type == "cuda")
-        _set_train_mode(module, o.freeze_norm)
+        _set_train_mode(module, o.freeze_norm, o.freeze_encoder)
         optimizer.zero_grad(set_to_none=True)
         pending: list[float] = []  # losses of this step's micro-batches (nan = skipped)
         t_step = time.perf_counter()
@@ -626,7 +629,7 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
                     for k, v in metrics.items():
                         writer.add_scalar(f"val/{k}", v, state["step"])
                 bar.write(f"epoch {epoch}: train loss {row['train_loss']:.4f}, val {cfg.validation.metric} {value:.4f}")
-            _set_train_mode(module, o.freeze_norm)
+            _set_train_mode(module, o.freeze_norm, o.freeze_encoder)
             d.barrier()
         state["metrics"].append(row)
         if d.main:

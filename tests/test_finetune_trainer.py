@@ -79,43 +79,59 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 # ----------------------------------------------------------------------------------------- learning
 
 
-def test_a_short_fine_tuning_lowers_the_loss_and_beats_the_median_depth_on_an_unseen_frame(tmp_path):
+def _fixed_patch_loss(adapter, size: tuple[int, int]) -> float:
+    """SILog of the adapter on a fixed set of training patches (no augmentation), in eval mode."""
+    from finetune import PatchDataset, SILogLoss
+    from finetune.trainer import _Subset
+
+    ds = PatchDataset(_Subset(ManifestDataset(KITTI), [0, 1]), patch_size=size, patches_per_image=12, padding=0.1,
+                      augment=False, seed=123, fill=adapter.constraints.pad_value)
+    xs = [ds[i] for i in range(len(ds))]
+    adapter.eval()
+    with torch.no_grad():
+        depth = adapter.forward_train(torch.stack([x["image"] for x in xs]), torch.stack([x["K"] for x in xs])).depth
+    return float(SILogLoss()(depth, torch.stack([x["depth"] for x in xs]), torch.stack([x["valid"] for x in xs])))
+
+
+def test_a_short_fine_tuning_lowers_the_loss_and_beats_the_median_depth_on_an_unseen_frame(tmp_path, capsys):
+    from patchwrap import PatchWrapper
+
     require_data("kitti_raw")
-    cfg = config(tmp_path / "run", steps=None, epochs=4, checkpoint_every=None,
-                 patches={"size": [128, 192], "patches_per_image": 12, "padding": 0.1},
+    size = (128, 192)
+    cfg = config(tmp_path / "run", steps=None, epochs=8, checkpoint_every=None,
+                 patches={"size": list(size), "patches_per_image": 12, "padding": 0.1},
                  data={"train": {"kind": "manifest", "path": KITTI, "indices": [0, 1]},
                        "val": {"kind": "manifest", "path": KITTI, "indices": [2]}},
-                 schedule={"name": "constant"}, batch_size=4)
+                 validation={"every_epochs": 2}, batch_size=4)
+    torch.manual_seed(0)
+    before = _fixed_patch_loss(BaselineAdapter(BaselineDepthNet("resnet18", decoder_channels=(64, 32, 16, 16, 8))), size)
     best = train(cfg)
     out = tmp_path / "run"
-    log = _csv(out / "train_log.csv")
-    assert len(log) == 24
-    first = np.mean([float(r["loss"]) for r in log[:4]])
-    last = np.mean([float(r["loss"]) for r in log[-4:]])
-    assert last < 0.75 * first, (first, last)
-    # the unseen frame: the wrapper's full warp layout against a constant at the median training depth
+    final = BaselineAdapter(BaselineDepthNet("resnet18", decoder_channels=(64, 32, 16, 16, 8)))
+    assert final.load_checkpoint(out / "model.safetensors").ok
+    after = _fixed_patch_loss(final, size)
+    assert after < 0.85 * before, (before, after)
+    # the unseen frame, through the wrapper, against a constant at the median training depth on the same pixels
     ds = ManifestDataset(KITTI)
     train_depth = np.concatenate([ds[i]["depth"][(ds[i]["depth"] > 1e-3) & (ds[i]["depth"] < 80)] for i in (0, 1)])
     item = ds[2]
-    constant = depth_metrics(np.full_like(item["depth"], np.median(train_depth)), item["depth"])["abs_rel"]
-    best_info = json.loads((out / "best.json").read_text())
-    assert best == out / "best.safetensors"
-    assert best_info["metrics"]["abs_rel"] < 0.9 * constant, (best_info["metrics"]["abs_rel"], constant)
-    # the saved weights reproduce that number through the adapter, and carry the training focal
-    from patchwrap import PatchWrapper
-
     adapter = BaselineAdapter(BaselineDepthNet("resnet18", decoder_channels=(64, 32, 16, 16, 8)))
-    assert adapter.load_checkpoint(best).ok
-    assert adapter.render_focal == pytest.approx(float(item["K"][1, 1]))
-    pred = PatchWrapper(adapter, patch_size=(128, 192), padding=0.1).predict(item["image"], item["K"])
-    again = depth_metrics(pred.depth, item["depth"], pred.valid)["abs_rel"]
-    assert again == pytest.approx(best_info["metrics"]["abs_rel"], rel=1e-4)
+    assert best == out / "best.safetensors" and adapter.load_checkpoint(best).ok
+    assert adapter.render_focal == pytest.approx(float(item["K"][1, 1]))  # the training focal travels with the weights
+    pred = PatchWrapper(adapter, patch_size=size, padding=0.1).predict(item["image"], item["K"])
+    model_abs_rel = depth_metrics(pred.depth, item["depth"], pred.valid)["abs_rel"]
+    constant = depth_metrics(np.full_like(item["depth"], np.median(train_depth)), item["depth"], pred.valid)["abs_rel"]
+    best_info = json.loads((out / "best.json").read_text())
+    assert model_abs_rel == pytest.approx(best_info["metrics"]["abs_rel"], rel=1e-4)
+    assert model_abs_rel < 0.9 * constant, (model_abs_rel, constant)
     metrics = _csv(out / "metrics.csv")
-    assert [int(r["epoch"]) for r in metrics] == [0, 1, 2, 3] and "val_abs_rel" in metrics[0]
+    assert [int(r["epoch"]) for r in metrics] == list(range(8))
+    assert [bool(r["val_abs_rel"]) for r in metrics] == [False, True] * 4
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 24 and summary["seconds_per_step"] > 0
-    print(f"loss {first:.3f} -> {last:.3f}; unseen-frame AbsRel {best_info['metrics']['abs_rel']:.3f} vs constant "
-          f"{constant:.3f}; {summary['seconds_per_step']:.2f} s per step")
+    assert summary["steps"] == 48 and summary["seconds_per_step"] > 0
+    with capsys.disabled():
+        print(f"\nfine-tuning, 48 steps: fixed-patch SILog {before:.3f} -> {after:.3f}; unseen frame AbsRel "
+              f"{model_abs_rel:.3f} vs constant {constant:.3f}; {summary['seconds_per_step']:.2f} s per step")
 
 
 def _csv(path: Path) -> list[dict]:
@@ -211,6 +227,24 @@ def test_torchrun_two_processes_equal_one_process_with_the_same_global_batch(tmp
     report = BaselineAdapter(BaselineDepthNet("resnet18", decoder_channels=(64, 32, 16, 16, 8))).load_checkpoint(
         latest_checkpoint(tmp_path / "ddp") / "model.safetensors")
     assert report.ok, str(report)
+
+
+def test_bf16_accumulation_clipping_and_a_frozen_encoder(tmp_path):
+    require_data("kitti_raw")
+    cfg = config(tmp_path / "run", steps=2, precision="bf16", accumulate=2, clip_grad_norm=0.5, checkpoint_every=None,
+                 optimizer={"name": "adamw", "lr_encoder": 1e-3, "lr_decoder": 1e-3, "freeze_encoder": True})
+    weights = train(cfg)
+    log = _csv(tmp_path / "run" / "train_log.csv")
+    assert [int(r["step"]) for r in log] == [1, 2]
+    assert all(np.isfinite(float(r["loss"])) and float(r["grad_norm"]) > 0 for r in log)
+    assert "lr_encoder" not in log[0] and float(log[0]["lr_decoder"]) > 0
+    torch.manual_seed(0)
+    start = BaselineDepthNet("resnet18", decoder_channels=(64, 32, 16, 16, 8)).state_dict()
+    trained = load_file(str(weights))
+    assert all(torch.equal(trained[k], start[k]) for k in start if k.startswith("encoder."))
+    assert any(not torch.equal(trained[k], start[k]) for k in start if k.startswith("decoder."))
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["global_batch"] == 4 and summary["steps"] == 2
 
 
 # ----------------------------------------------------------------------------------------- config
