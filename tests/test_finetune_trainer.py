@@ -253,7 +253,7 @@ def test_bf16_accumulation_clipping_and_a_frozen_encoder(tmp_path):
 @pytest.mark.parametrize("change, message", [
     (lambda c: c.update(optimiser={"name": "adam"}), "optimiser: unknown key"),
     (lambda c: c["optimizer"].update(lr_encoder=-1), "optimizer.lr_encoder: Input should be greater than 0"),
-    (lambda c: c["optimizer"].update(name="sgd"), "optimizer.name: Input should be 'adam', 'adamw' or 'sgd'"),
+    (lambda c: c["optimizer"].update(name="lamb"), "optimizer.name: Input should be 'adam', 'adamw' or 'sgd'"),
     (lambda c: c.pop("out_dir"), "out_dir: required key is missing"),
     (lambda c: c.update(steps=None), "give epochs, steps"),
     (lambda c: c["data"]["train"].update(kind="coco"), "data.train: Input tag 'coco'"),
