@@ -78,9 +78,7 @@ def read_state_dict(path: Any, *, wrappers: Sequence[str] = ("model_state_dict",
     """
     p = _local_path(path)
     if p.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        state: Any = load_file(str(p), device="cpu")
+        state: Any = _read_safetensors(p)
     else:
         try:
             state = torch.load(p, map_location="cpu", weights_only=weights_only)
@@ -101,6 +99,25 @@ def read_state_dict(path: Any, *, wrappers: Sequence[str] = ("model_state_dict",
                 break
         out[k] = v
     return out
+
+
+def _read_safetensors(p: Path) -> dict[str, torch.Tensor]:
+    """Tensors of a .safetensors file, with the names ``safetensors.torch.save_model`` folded into one.
+
+    ``save_model`` keeps one name per shared storage (a module registered twice, e.g. a norm that is also
+    ``downsample.1``) and records each dropped name in the metadata as ``dropped -> kept``; they are
+    restored here so that a strict load of that model sees every key.
+    """
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    state = load_file(str(p), device="cpu")
+    with safe_open(str(p), framework="pt") as f:
+        metadata = f.metadata() or {}
+    for dropped, kept in metadata.items():
+        if dropped not in state and kept in state:
+            state[dropped] = state[kept]
+    return state
 
 
 def load_into(module: torch.nn.Module, path: Any, *, strict: bool = True, **read_options: Any) -> CheckpointReport:

@@ -146,9 +146,9 @@ class LossConfig(_Section):
 
 class OptimizerConfig(_Section):
     """Adam, AdamW or SGD (with ``momentum``) with one learning rate for the encoder and one for the rest
-    (the seed paper: Adam, 1e-5 / 1e-4). ``freeze_encoder`` trains the decoder only (the encoder stays in eval mode, its statistics fixed); ``freeze_norm``
-    keeps every batch-norm layer in eval mode (running statistics fixed, as small batches would spoil
-    them)."""
+    (the seed paper: Adam, 1e-5 / 1e-4). ``freeze_encoder`` trains the decoder only (the encoder stays in
+    eval mode, its statistics fixed); ``freeze_norm`` keeps every batch-norm layer in eval mode (running
+    statistics fixed, as small batches would spoil them)."""
 
     name: Literal["adam", "adamw", "sgd"] = "adam"
     lr_encoder: float = Field(1e-5, gt=0)

@@ -50,6 +50,10 @@ class ScaleInvariantLoss(torch.nn.Module):
         self.alpha, self.lam, self.per_image = float(alpha), float(lam), per_image
         self.min_depth, self.max_depth = min_depth, max_depth
 
+    def extra_repr(self) -> str:
+        return (f"alpha={self.alpha:g}, lam={self.lam:g}, per_image={self.per_image}, "
+                f"depth in ({self.min_depth:g}, {self.max_depth:g})")
+
     def _value(self, g: torch.Tensor) -> torch.Tensor:
         return self.alpha * torch.sqrt((g.pow(2).mean() - self.lam * g.mean().pow(2)).clamp_min(1e-12))
 
@@ -82,6 +86,9 @@ class CanonicalL1Loss(torch.nn.Module):
     def __init__(self, gamma: float = 0.9, *, min_depth: float = 1e-3, max_depth: float = 200.0) -> None:
         super().__init__()
         self.gamma, self.min_depth, self.max_depth = float(gamma), min_depth, max_depth
+
+    def extra_repr(self) -> str:
+        return f"gamma={self.gamma:g}"
 
     def forward(self, preds: torch.Tensor | Sequence[torch.Tensor], target: torch.Tensor,
                 mask: Optional[torch.Tensor] = None) -> torch.Tensor:

@@ -508,8 +508,9 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
     elif resume and d.main:
         print(f"no checkpoint in {out}: starting from the beginning", flush=True)
 
-    metadata = {"adapter": cfg.model.adapter, "factory": cfg.model.factory, "kwargs": json.dumps(cfg.model.kwargs),
-                "method": p.method, "patch_size": json.dumps(list(size)), "focal": json.dumps(focal)}
+    metadata = {"patchwrap.adapter": cfg.model.adapter, "patchwrap.factory": cfg.model.factory,
+                "patchwrap.kwargs": json.dumps(cfg.model.kwargs, default=repr), "patchwrap.method": p.method,
+                "patchwrap.patch_size": json.dumps(list(size)), "patchwrap.focal": json.dumps(focal)}
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "config.json", {"config": cfg.model_dump(mode="json", fallback=repr), "patch_size": list(size),

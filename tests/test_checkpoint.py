@@ -80,3 +80,27 @@ def test_a_file_without_tensors_is_refused(tmp_path):
     torch.save({"epoch": 3}, tmp_path / "c.pth")
     with pytest.raises(ValueError, match="no state dict"):
         read_state_dict(tmp_path / "c.pth")
+
+
+def test_safetensors_of_a_model_with_a_shared_module_load_strictly(tmp_path):
+    """A module registered under two names (Metric3D's ResidualBlock puts ``norm3`` in ``downsample`` too):
+    ``save_model`` keeps one name per storage and records the other in the metadata."""
+    from safetensors.torch import save_model
+
+    class Block(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(3, 4, 1)
+            self.norm3 = torch.nn.BatchNorm2d(4)
+            self.downsample = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), self.norm3)
+
+    torch.manual_seed(0)
+    src = Block()
+    with torch.no_grad():
+        src.norm3.weight.uniform_(0.5, 2.0)
+    save_model(src, str(tmp_path / "b.safetensors"), metadata={"patchwrap.focal": "721.5"})
+    dst = Block()
+    report = load_into(dst, tmp_path / "b.safetensors")
+    assert report.ok, str(report)
+    for k, v in src.state_dict().items():
+        torch.testing.assert_close(dst.state_dict()[k], v, rtol=0, atol=0)
