@@ -1,7 +1,8 @@
 """``baseline``: the seed paper's baseline network (section 5.1), a timm ResNet encoder-decoder for log-depth.
 
-``BaselineDepthNet(encoder="resnet18" | "resnet34" | "resnet50")``: timm ``features_only`` encoder (random
-init here: nothing is downloaded), a U-Net decoder (upsample x2, concatenate the skip, two 3x3 convs with
+``BaselineDepthNet(encoder="resnet18" | "resnet34" | "resnet50")``, the paper's encoders (any timm model whose
+``features_only`` levels reduce by 2, 4, 8, 16, 32 works, e.g. ``resnet10t`` for the small bundled demo): a timm
+encoder (random init here: nothing is downloaded), a U-Net decoder (upsample x2, concatenate the skip, two 3x3 convs with
 ELU, no normalisation layers), a 3x3 head predicting log z clamped to [log min_depth, log max_depth]
 (1e-3 and 80 m, KITTI) and exponentiated. It takes no camera: its metric scale belongs to the focal it
 was trained at, so the adapter renders patches at that focal (``focal``, or the net's ``focal``
@@ -25,6 +26,7 @@ from .base import DepthAdapter, TrainOutput
 
 __all__ = ["BaselineDepthNet", "BaselineAdapter", "ENCODERS"]
 
+#: The seed paper's encoders (section 5.1).
 ENCODERS = ("resnet18", "resnet34", "resnet50")
 
 
@@ -52,16 +54,22 @@ class BaselineDepthNet(nn.Module):
                  min_depth: float = 1e-3, max_depth: float = 80.0, focal: Optional[float] = None,
                  init_depth: float = 10.0) -> None:
         super().__init__()
-        if encoder not in ENCODERS:
-            raise ValueError(f"encoder must be one of {', '.join(ENCODERS)}, got {encoder!r}")
+        if not isinstance(encoder, str) or not encoder:
+            raise TypeError(f"encoder must be a timm model name (the paper's: {', '.join(ENCODERS)}), got {encoder!r}")
         if not 0 < min_depth < init_depth < max_depth:
             raise ValueError(f"need 0 < min_depth < init_depth < max_depth, got {min_depth}, {init_depth}, {max_depth}")
         if len(decoder_channels) != 5:
             raise ValueError(f"decoder_channels must give 5 stages (deepest first), got {decoder_channels}")
         import timm
 
-        self.encoder = timm.create_model(encoder, pretrained=False, features_only=True)
-        chans = list(self.encoder.feature_info.channels())  # strides 2, 4, 8, 16, 32
+        try:
+            self.encoder = timm.create_model(encoder, pretrained=False, features_only=True)
+        except RuntimeError as exc:
+            raise ValueError(f"encoder {encoder!r}: timm cannot build it with features_only ({exc})") from None
+        if list(self.encoder.feature_info.reduction()) != [2, 4, 8, 16, 32]:
+            raise ValueError(f"encoder {encoder!r} gives features at strides {self.encoder.feature_info.reduction()}; "
+                             "the decoder needs 2, 4, 8, 16, 32 (the paper's: " + ", ".join(ENCODERS) + ")")
+        chans = list(self.encoder.feature_info.channels())
         skips = chans[:-1][::-1] + [0]
         blocks, c = [], chans[-1]
         for c_skip, c_out in zip(skips, decoder_channels):

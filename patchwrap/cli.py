@@ -131,7 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("data", type=Path, help="folder with manifest.json (or the file itself)")
     e.add_argument("--model", required=True, help="model factory as module:factory")
     e.add_argument("--adapter", default=None)
-    e.add_argument("--checkpoint", type=Path, default=None)
+    e.add_argument("--checkpoint", default=None,
+                   help="local checkpoint for every method, or method=FILE,... (e.g. full=a.safetensors,warp=b.safetensors)")
     e.add_argument("--constraints", type=str, default=None)
     e.add_argument("--methods", default="full,crop,warp", help="comma-separated methods to compare")
     e.add_argument("--patch-size", type=_parse_size, default=None, help="HxW for crop and warp")
@@ -156,9 +157,11 @@ def run_eval(args: argparse.Namespace) -> dict:
     if not methods or bad:
         raise ValueError(f"--methods must list full, crop and/or warp, got {args.methods!r}")
     wrappers = {}
+    checkpoints = _checkpoints(args.checkpoint, methods)
     for m in methods:
         ns = argparse.Namespace(**vars(args))
         ns.method, ns.rows, ns.padding, ns.rotation = m, 1, 0.0, "upright"
+        ns.checkpoint = checkpoints[m]
         if m == "full":
             ns.patch_size = ns.num_patches = ns.focal = None
         elif m == "crop":
@@ -167,6 +170,20 @@ def run_eval(args: argparse.Namespace) -> dict:
     dataset = ManifestDataset(args.data)
     return evaluate(wrappers, dataset, args.out, min_depth=args.min_depth, max_depth=args.max_depth, crop=args.crop,
                     figures=args.figures)
+
+
+def _checkpoints(text: Optional[str], methods: Sequence[str]) -> dict[str, Optional[Path]]:
+    """``--checkpoint``: one file for every method, or ``method=FILE,...`` (a model trained per method)."""
+    if text is None or "=" not in text:
+        return {m: None if text is None else Path(text) for m in methods}
+    out: dict[str, Optional[Path]] = {m: None for m in methods}
+    for part in text.split(","):
+        method, _, path = part.partition("=")
+        if method.strip() not in methods or not path.strip():
+            raise ValueError(f"--checkpoint must be FILE or method=FILE,... with methods among {', '.join(methods)}, "
+                             f"got {part!r}")
+        out[method.strip()] = Path(path.strip())
+    return out
 
 
 def _wrapper(args: argparse.Namespace) -> PatchWrapper:
@@ -179,10 +196,12 @@ def _wrapper(args: argparse.Namespace) -> PatchWrapper:
     if args.constraints is not None:
         options["constraints"] = InputConstraints.model_validate_json(args.constraints)
     if args.adapter is not None:
-        wrapper = PatchWrapper.from_adapter(args.adapter, model, **options)
         if args.checkpoint is not None:
-            print(wrapper.model.load_checkpoint(args.checkpoint))
-        return wrapper
+            # loaded before the wrapper reads the adapter's constraints: a checkpoint may carry its training focal
+            from .registry import get_adapter
+
+            print(get_adapter(args.adapter)(model).load_checkpoint(args.checkpoint))
+        return PatchWrapper.from_adapter(args.adapter, model, **options)
     if args.checkpoint is not None:
         raise ValueError("--checkpoint needs --adapter (the adapter knows the family's checkpoint layout)")
     return PatchWrapper(model, **options)

@@ -105,3 +105,31 @@ def test_errors_are_reported_not_raised(argv, message, capsys, tmp_path):
 
 def test_load_factory_calls_the_factory():
     assert callable(load_factory(ORACLE))
+
+
+def test_eval_takes_one_checkpoint_per_method_and_its_training_focal(tmp_path, capsys):
+    import torch
+    from conftest import require_data
+    from safetensors.torch import save_model
+
+    from adapters.baseline import BaselineDepthNet
+
+    data = require_data("kitti_raw")
+    files = {}
+    for method, depth, focal in (("full", 12.0, 721.5377), ("warp", 30.0, 700.0)):
+        net = BaselineDepthNet("resnet18", init_depth=depth, focal=focal)
+        with torch.no_grad():
+            net.head.weight.zero_()  # a constant map: which checkpoint ran is told by the depth it gives
+        files[method] = tmp_path / f"{method}.safetensors"
+        save_model(net, str(files[method]))
+    argv = ["eval", str(data), "--model", "adapters.baseline:BaselineDepthNet", "--adapter", "baseline", "--methods",
+            "full,warp", "--checkpoint", f"full={files['full']},warp={files['warp']}", "--figures", "0",
+            "--out", str(tmp_path / "eval")]
+    assert main(argv) == 0
+    rows = [json.loads(line) for line in (tmp_path / "eval" / "per_image.jsonl").read_text().splitlines()]
+    assert len(rows) == 3
+    assert "f'=700.0" in rows[0]["layout"]["warp"]  # the warp checkpoint's training focal planned the patches
+    summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
+    assert summary["common"]["full"]["all"]["abs_rel"] != summary["common"]["warp"]["all"]["abs_rel"]
+    assert main([*argv[:-2], "--checkpoint", "crop=x.pth", "--out", str(tmp_path / "e2")]) == 2
+    assert "method=FILE" in capsys.readouterr().err
