@@ -1,0 +1,93 @@
+"""The seed paper's table-1/table-2 experiment on the street world: Full, Crop and Warp models of one
+architecture and budget, trained on ``evals.world`` frames and scored on unseen seeds.
+
+One command per step (the README lists them with the budget):
+
+- ``python -m evals.reproduce data --preset kitti --out outputs/world/kitti_test`` writes a held-out split
+  (seeds ``TEST_SEEDS``) as a manifest folder for ``patchwrap eval``;
+- ``patchwrap finetune evals/configs/world_kitti_warp.yaml`` trains one run (``world_{preset}_{method}.yaml``);
+- ``patchwrap eval ... --checkpoint full=...,crop=...,warp=...`` scores the three models, each with its method;
+- ``python -m evals.reproduce table outputs/repro/kitti_eval [...]`` prints the tables shaped like the paper's.
+
+``small_net`` and ``world_split`` are the factories the configs and ``patchwrap eval`` name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Literal, Optional
+
+from adapters.baseline import BaselineDepthNet
+
+__all__ = ["small_net", "world_split", "table_markdown", "main", "SMALL_NET"]
+
+#: The reproduction's network: the paper's baseline design with a small ResNet (fits the 15 MB demo budget in fp16).
+SMALL_NET = {"encoder": "resnet10t", "decoder_channels": (128, 64, 32, 16, 16)}
+
+
+def small_net() -> BaselineDepthNet:
+    """The reproduction's network with random weights (``module:factory`` for ``patchwrap eval``)."""
+    return BaselineDepthNet(SMALL_NET["encoder"], decoder_channels=SMALL_NET["decoder_channels"])
+
+
+def world_split(preset: str = "kitti", split: Literal["train", "val", "test"] = "train", count: int = 100,
+                cache_dir: Optional[str] = None):
+    """``count`` frames of a world split as a data set (the configs' ``kind: factory``): ``train`` the first
+    training seeds, ``val`` the last ones (never trained on in these runs), ``test`` the held-out seeds."""
+    from .world import TEST_SEEDS, TRAIN_SEEDS, StreetWorld
+
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
+    seeds = {"train": TRAIN_SEEDS[:count], "val": TRAIN_SEEDS[-count:], "test": TEST_SEEDS[:count]}[split]
+    return StreetWorld(preset, seeds=seeds, cache_dir=cache_dir)
+
+
+_TABLE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "d1", "d2", "d3")
+
+
+def table_markdown(summaries: Sequence[tuple[str, dict]]) -> str:
+    """Table 1 (common pixels, whole image) and table 2 (AbsRel and d1 by image third) for each preset."""
+    lines = ["| preset | method | " + " | ".join(_TABLE_KEYS) + " | pixels |",
+             "|---|---|" + "---|" * (len(_TABLE_KEYS) + 1)]
+    for preset, s in summaries:
+        for method, regions in s["common"].items():
+            r = regions["all"]
+            lines.append(f"| {preset} | {method} | " + " | ".join(f"{r[k]:.4f}" for k in _TABLE_KEYS)
+                         + f" | {r['pixels']} |")
+    lines += ["", "| preset | method | left AbsRel / d1 | centre AbsRel / d1 | right AbsRel / d1 |", "|---|---|---|---|---|"]
+    for preset, s in summaries:
+        for method, regions in s["common"].items():
+            cells = [f"{regions[k]['abs_rel']:.4f} / {regions[k]['d1']:.4f}" for k in ("left", "centre", "right")]
+            lines.append(f"| {preset} | {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evals.reproduce", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("data", help="write a held-out world split as a manifest folder")
+    d.add_argument("--preset", default="kitti")
+    d.add_argument("--count", type=int, default=10)
+    d.add_argument("--out", type=Path, required=True)
+    t = sub.add_parser("table", help="tables from patchwrap eval folders (summary.json)")
+    t.add_argument("evals", nargs="+", type=Path, help="eval output folders, named <preset>_eval")
+    args = parser.parse_args(argv)
+    if args.command == "data":
+        from .world import TEST_SEEDS, write_manifest
+
+        path = write_manifest(args.out, args.preset, TEST_SEEDS[: args.count])
+        print(f"wrote {args.count} held-out {args.preset} frames: {path}")
+        return 0
+    summaries = []
+    for folder in args.evals:
+        summary = json.loads((folder / "summary.json").read_text())
+        summaries.append((folder.name.removesuffix("_eval"), summary))
+    print(table_markdown(summaries))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
