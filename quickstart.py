@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
-"""Quick start: ``python3 quickstart.py predict`` runs the main job, ``python3 quickstart.py test`` the tests.
+"""Quick start: ``python3 quickstart.py demo`` runs the main job, ``python3 quickstart.py test`` the tests.
 
 On first use it makes a local ``.venv`` and installs patchwrap with its dev tools, pinned by
 ``constraints-ci.txt``; later runs reuse it (it reinstalls when pyproject.toml or the pins change).
-Extra arguments go to ``patchwrap predict`` or to pytest.
+``demo`` is ``patchwrap demo`` (the bundled street-world model, full vs crop vs warp); ``predict ARGS``
+runs ``patchwrap predict ARGS``; extra arguments go to the command or to pytest.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
 STAMP = VENV / ".patchwrap-install"
-DEMO_ARGS = ["--demo", "--model", "patchwrap.synthetic:distance_oracle", "--out", "outputs/demo"]
 
 
 def _fingerprint() -> str:
@@ -42,13 +42,13 @@ def ensure_env() -> None:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("predict", "test"):
+    if not argv or argv[0] not in ("demo", "predict", "test"):
         print(__doc__.strip())
         return 2
     ensure_env()
     command, rest = argv[0], argv[1:]
-    if command == "predict":
-        return subprocess.run([str(BIN / "patchwrap"), "predict", *(rest or DEMO_ARGS)], cwd=ROOT).returncode
+    if command in ("demo", "predict"):
+        return subprocess.run([str(BIN / "patchwrap"), command, *rest], cwd=ROOT).returncode
     code = subprocess.run([str(BIN / "python"), "-m", "pytest", *(rest or ["-q"])], cwd=ROOT).returncode
     if code == 5:
         print("quickstart: pytest collected no tests: failing on purpose", file=sys.stderr)

@@ -7,7 +7,9 @@ One command per step (the README lists them with the budget):
   (seeds ``TEST_SEEDS``) as a manifest folder for ``patchwrap eval``;
 - ``patchwrap finetune evals/configs/world_kitti_warp.yaml`` trains one run (``world_{preset}_{method}.yaml``);
 - ``patchwrap eval ... --checkpoint full=...,crop=...,warp=...`` scores the three models, each with its method;
-- ``python -m evals.reproduce table outputs/repro/kitti_eval [...]`` prints the tables shaped like the paper's.
+- ``python -m evals.reproduce table outputs/repro/kitti_eval [...]`` prints the tables shaped like the paper's;
+- ``python -m evals.reproduce bundle outputs/repro/world_wide_warp/model.safetensors`` stores a run's weights in
+  float16 as the bundled demo model (``evals/demo_model/``).
 
 ``small_net`` and ``world_split`` are the factories the configs and ``patchwrap eval`` name.
 """
@@ -45,6 +47,26 @@ def world_split(preset: str = "kitti", split: Literal["train", "val", "test"] = 
     return StreetWorld(preset, seeds=seeds, cache_dir=cache_dir)
 
 
+def bundle(weights: Path, out: Optional[Path] = None) -> Path:
+    """A trained ``small_net`` state in float16 (the focal buffer too), written atomically with its metadata."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from patchwrap.io import atomic_write
+
+    from .demo import DEMO_MODEL
+
+    out = DEMO_MODEL if out is None else Path(out)
+    state = load_file(str(weights))
+    with safe_open(str(weights), framework="pt") as f:
+        metadata = dict(f.metadata() or {})
+    small_net().load_state_dict(state, strict=True)  # refuses weights of another architecture
+    half = {k: (v.half() if v.is_floating_point() and k != "focal" else v).contiguous() for k, v in state.items()}
+    metadata["patchwrap.source"] = str(weights)
+    atomic_write(out, lambda tmp: save_file(half, tmp, metadata=metadata))
+    return out
+
+
 _TABLE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "d1", "d2", "d3")
 
 
@@ -72,6 +94,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     d.add_argument("--preset", default="kitti")
     d.add_argument("--count", type=int, default=10)
     d.add_argument("--out", type=Path, required=True)
+    b = sub.add_parser("bundle", help="store a run's weights in float16 as the bundled demo model")
+    b.add_argument("weights", type=Path)
+    b.add_argument("--out", type=Path, default=None, help="default: evals/demo_model/street_warp_resnet10t.safetensors")
     t = sub.add_parser("table", help="tables from patchwrap eval folders (summary.json)")
     t.add_argument("evals", nargs="+", type=Path, help="eval output folders, named <preset>_eval")
     args = parser.parse_args(argv)
@@ -80,6 +105,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
         path = write_manifest(args.out, args.preset, TEST_SEEDS[: args.count])
         print(f"wrote {args.count} held-out {args.preset} frames: {path}")
+        return 0
+    if args.command == "bundle":
+        path = bundle(args.weights, args.out)
+        print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB)")
         return 0
     summaries = []
     for folder in args.evals:

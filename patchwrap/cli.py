@@ -3,8 +3,8 @@
 ``patchwrap predict IMAGE... --model module:factory [--adapter NAME] (--K ... | --calib FILE)`` runs a
 depth model patch by patch on images or folders of images; ``patchwrap predict --demo`` on a
 generated scene with exact depth; ``patchwrap eval DATA`` compares full / crop / warp on a data set;
-``patchwrap finetune CONFIG.yaml [--resume]`` fine-tunes a model on warped patches; ``patchwrap adapters``
-lists the registered adapters.
+``patchwrap demo`` runs the bundled street-world model; ``patchwrap finetune CONFIG.yaml [--resume]``
+fine-tunes a model on warped patches; ``patchwrap adapters`` lists the registered adapters.
 """
 
 from __future__ import annotations
@@ -123,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
     p.add_argument("--out", type=Path, default=Path("outputs/predict"), help="output folder")
     sub.add_parser("adapters", help="list the registered adapters and their default constraints")
+    dm = sub.add_parser("demo", help="the bundled street-world model on an unseen 120-degree world frame: "
+                                     "full vs crop vs warp, metrics and a figure")
+    dm.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
+    dm.add_argument("--frame", type=int, default=0, help="which held-out world frame (0, 1, ...)")
     t = sub.add_parser("finetune", help="fine-tune a depth model on warped patches (a YAML or JSON config; "
                                         "under torchrun: DDP)")
     t.add_argument("config", type=Path, help="config file (see finetune.config and the README)")
@@ -290,6 +294,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.command == "adapters":
             for name, doc, constraints in list_adapter_rows():
                 print(f"{name:<20} {doc}\n{'':<20} constraints: {constraints}")
+            return 0
+        if args.command == "demo":
+            from evals.demo import run_demo
+
+            summary = run_demo(args.out, seed_index=args.frame)
+            print(summary["report"])
+            print(f"frame {summary['frame']} in {summary['seconds']:.1f} s; wrote {args.out}/report.md, summary.json, "
+                  "per_image.csv, figure_000.png")
             return 0
         if args.command == "finetune":
             from finetune import train
