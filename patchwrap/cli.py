@@ -316,7 +316,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                   "per_image.csv, per_image.jsonl, figure_*.png")
             return 0
         summary = run_predict(args)
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError, FileNotFoundError) as exc:
         print(f"patchwrap: error: {exc}", file=sys.stderr)
         return 2
     for entry in summary["images"]:
