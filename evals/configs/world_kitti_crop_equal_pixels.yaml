@@ -1,0 +1,18 @@
+# Street-world reproduction of the seed paper's table 1: the crop model on the kitti preset.
+# The same run with the pixel budget of the full model's 200 steps instead of the same number of steps.
+#   .venv/bin/patchwrap finetune evals/configs/world_kitti_crop_equal_pixels.yaml
+model: {factory: evals.reproduce:small_net, adapter: baseline}
+data:
+  train: {kind: factory, factory: evals.reproduce:world_split,
+          kwargs: {preset: kitti, split: train, count: 100, cache_dir: outputs/world/cache}}
+  val: {kind: factory, factory: evals.reproduce:world_split,
+        kwargs: {preset: kitti, split: val, count: 4, cache_dir: outputs/world/cache}}
+patches: {method: crop, size: [256, 384], patches_per_image: 4}
+loss: {name: silog}
+optimizer: {name: adam, lr_encoder: 1.0e-3, lr_decoder: 1.0e-3}
+schedule: {name: poly, power: 0.9}
+steps: 950   # 200 x 4.74: the pixels full sees in 200 steps (375x1242 vs 256x384 per sample)
+batch_size: 2
+seed: 0
+validation: {max_images: 4, every_epochs: 5}
+out_dir: outputs/repro/world_kitti_crop_equal_pixels
