@@ -19,17 +19,15 @@ so the hit parameter t of the world point C + t d is the camera z-depth (metres)
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Union
 
-import cv2
 import numpy as np
+
+from patchwrap.io import atomic_write, write_depth_png, write_image, write_json
 
 __all__ = ["PRESETS", "MATERIALS", "preset_camera", "CameraPose", "Street", "make_street", "random_pose", "cast",
            "render", "render_frame", "StreetWorld", "TRAIN_SEEDS", "TEST_SEEDS", "write_manifest", "camera_rotation"]
@@ -540,18 +538,6 @@ def render_frame(seed: int, preset: str = "kitti") -> dict[str, Any]:
     return {"image": image, "depth": depth, "K": K, "name": f"{preset}_{int(seed):06d}"}
 
 
-def _atomic_write(path: Path, write: Any, suffix: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 class StreetWorld:
     """Street-world frames as an evaluation data set (the item format of ``evals.datasets``).
 
@@ -588,8 +574,8 @@ class StreetWorld:
                 return {"image": z["image"], "depth": z["depth"], "K": z["K"], "name": str(z["name"])}
         item = render_frame(seed, self.preset)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write(path, lambda f: np.savez(f, image=item["image"], depth=item["depth"], K=item["K"],
-                                               name=np.array(item["name"])), ".tmp")
+        atomic_write(path, lambda tmp: np.savez(tmp, image=item["image"], depth=item["depth"], K=item["K"],
+                                                name=np.array(item["name"])))
         return item
 
 
@@ -602,14 +588,8 @@ def write_manifest(out_dir: PathLike, preset: str, seeds: Iterable[int]) -> Path
     for seed in seeds:
         frame = render_frame(int(seed), preset)
         name = frame["name"]
-        depth = np.round(np.clip(frame["depth"].astype(np.float64), 0.0, 255.99) * 256.0).astype(np.uint16)
-        for file, array in ((f"{name}.png", cv2.cvtColor(frame["image"], cv2.COLOR_RGB2BGR)), (f"{name}_depth.png", depth)):
-            ok, data = cv2.imencode(".png", array)
-            if not ok:
-                raise ValueError(f"cannot encode {out / file}")
-            _atomic_write(out / file, lambda f, data=data: f.write(data.tobytes()), ".png")
+        write_image(out / f"{name}.png", frame["image"])
+        write_depth_png(out / f"{name}_depth.png", frame["depth"], scale=256.0)
         entries.append({"image": f"{name}.png", "depth": f"{name}_depth.png", "depth_scale": 256.0,
                         "K": frame["K"].tolist(), "source": f"patchwrap street world, seed {int(seed)}"})
-    manifest = out / "manifest.json"
-    _atomic_write(manifest, lambda f: f.write(json.dumps(entries, indent=1).encode()), ".json")
-    return manifest
+    return write_json(out / "manifest.json", entries)
