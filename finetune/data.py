@@ -194,8 +194,7 @@ class PatchDataset(torch.utils.data.Dataset):
     def layout(self, draw: PatchDraw) -> PatchLayout:
         """The one-patch layout of a draw, for ``extract_patches`` / ``extract_depth``."""
         image, _, K, _ = self._item(draw.index)
-        method = "full" if self.method == "full" else self.method
-        return PatchLayout(tuple(image.shape[-2:]), K, (draw.patch,), method, self.rotation, self.padding)
+        return PatchLayout(tuple(image.shape[-2:]), K, (draw.patch,), self.method, self.rotation, self.padding)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         d = self.draw(i)

@@ -478,7 +478,7 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
         raise ConfigError(f"an epoch has {len(patches)} patches ({len(train_set)} images x {p.patches_per_image}) for "
                           f"{d.world} process(es): fewer than batch_size x accumulate = "
                           f"{cfg.batch_size * cfg.accumulate}; raise patches.patches_per_image or lower batch_size")
-    total_steps = cfg.steps if cfg.epochs is None else epochs_steps(cfg.epochs, steps_per_epoch, cfg.steps)
+    total_steps = min(v for v in (cfg.steps, None if cfg.epochs is None else cfg.epochs * steps_per_epoch) if v is not None)
     n_epochs = math.ceil(total_steps / steps_per_epoch)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(cfg.schedule, total_steps, steps_per_epoch))
     amp_dtype = _AMP[cfg.precision]
@@ -658,12 +658,6 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
     d.barrier()
     best = out / "best.safetensors"
     return best if best.is_file() else final
-
-
-def epochs_steps(epochs: int, steps_per_epoch: int, steps: Optional[int]) -> int:
-    """Optimiser steps of a run of ``epochs`` epochs, capped at ``steps`` when given."""
-    total = epochs * steps_per_epoch
-    return total if steps is None else min(total, steps)
 
 
 def _parameter_checksums(module: nn.Module, d: _Dist, device: torch.device) -> list[float]:
