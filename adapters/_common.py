@@ -7,6 +7,8 @@ from typing import Any, Optional
 
 import torch
 
+from patchwrap.adapter import model_device, model_dtype
+
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "check_focal", "normalised", "depth_map"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -21,15 +23,6 @@ def check_focal(focal: Optional[float]) -> Optional[float]:
     return float(focal)
 
 
-def _first_tensor(model: Any) -> Optional[torch.Tensor]:
-    if isinstance(model, torch.nn.Module):
-        for t in model.parameters():
-            return t
-        for t in model.buffers():
-            return t
-    return None
-
-
 def normalised(images: torch.Tensor, model: Any, mean: tuple[float, ...], std: tuple[float, ...],
                 stride: int, family: str) -> torch.Tensor:
     """RGB in [0, 1] (b, 3, h, w) -> the family's normalised input, on the model's device and dtype."""
@@ -39,9 +32,8 @@ def normalised(images: torch.Tensor, model: Any, mean: tuple[float, ...], std: t
     if h % stride or w % stride:
         raise ValueError(f"{family}: input sides must be multiples of {stride}, got {h}x{w} "
                          "(PatchWrapper plans such sizes from the adapter's constraints)")
-    ref = _first_tensor(model)
-    device = ref.device if ref is not None else images.device
-    dtype = ref.dtype if ref is not None and ref.is_floating_point() else torch.float32
+    device = model_device(model, default=images.device)
+    dtype = model_dtype(model)
     x = images.to(device=device, dtype=torch.float32)
     m = torch.tensor(mean, dtype=torch.float32, device=device).view(1, 3, 1, 1)
     s = torch.tensor(std, dtype=torch.float32, device=device).view(1, 3, 1, 1)

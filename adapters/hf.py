@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import warnings
 from pathlib import Path
 from typing import Any, Literal, Optional, Union
@@ -57,9 +56,12 @@ from typing import Any, Literal, Optional, Union
 import torch
 import torch.nn.functional as F
 
+from patchwrap.adapter import model_device, model_dtype
+from patchwrap.checkpoint import looks_like_hub_name
 from patchwrap.constraints import InputConstraints
 from patchwrap.registry import register_adapter
 
+from ._common import IMAGENET_MEAN, IMAGENET_STD
 from .base import DepthAdapter, TrainOutput
 
 __all__ = ["HFDepthAdapter", "SUPPORTED_MODEL_TYPES", "DPT_KITTI_SCALE", "DPT_KITTI_SHIFT"]
@@ -67,8 +69,6 @@ __all__ = ["HFDepthAdapter", "SUPPORTED_MODEL_TYPES", "DPT_KITTI_SCALE", "DPT_KI
 SUPPORTED_MODEL_TYPES = ("dpt", "depth_anything", "zoedepth", "depth_pro")
 DPT_KITTI_SCALE = 0.00006016
 DPT_KITTI_SHIFT = 0.00579
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 HALF = (0.5, 0.5, 0.5)
 #: Image-processor defaults of transformers 5.27.1 (DPTImageProcessor, ZoeDepthImageProcessor,
 #: DepthProImageProcessor: IMAGENET_STANDARD_*), Depth Anything: ImageNet (hub configs, upstream).
@@ -81,8 +81,6 @@ DEFAULT_NORMALISATION = {
 KITTI_FOCAL = 721.5
 DEPTH_ANYTHING_OUTDOOR_FOCAL = 1001.5
 DEPTH_ANYTHING_INDOOR_FOCAL = 598.0
-_URL = re.compile(r"^[a-z][a-z0-9+.-]*://", re.IGNORECASE)
-_HUB_NAME = re.compile(r"^[\w.-]+/[\w.-]+$")
 
 Output = Literal["metric", "inverse"]
 
@@ -257,9 +255,7 @@ class HFDepthAdapter(DepthAdapter):
 
     # ---- the call ---------------------------------------------------------------------------
     def _device_dtype(self) -> tuple[torch.device, torch.dtype]:
-        for p in self.model.parameters():
-            return p.device, p.dtype
-        return torch.device("cpu"), torch.float32
+        return model_device(self.model), model_dtype(self.model)
 
     def normalise(self, images: torch.Tensor) -> torch.Tensor:
         """RGB in [0, 1] -> the model's ``pixel_values`` (on its device and in its dtype)."""
@@ -324,7 +320,7 @@ class HFDepthAdapter(DepthAdapter):
         path = Path(folder)
         if not path.is_dir():
             text = str(folder)
-            if _URL.match(text) or (_HUB_NAME.match(text) and not path.exists()):
+            if not path.exists() and looks_like_hub_name(text):
                 raise ValueError(f"{text!r} looks like a hub name or URL; nothing is downloaded here: pass a local "
                                  "folder (one written by save_pretrained, holding config.json and the weights)")
             raise ValueError(f"model folder {text!r} does not exist or is not a folder: pass a local folder "

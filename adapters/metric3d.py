@@ -48,6 +48,7 @@ from typing import Any, Literal, Optional
 
 import torch
 
+from patchwrap.adapter import model_device
 from patchwrap.constraints import InputConstraints
 from patchwrap.registry import register_adapter
 
@@ -75,14 +76,6 @@ CONFIDENCE_FLOOR = 1e-3
 _ANCHOR = "depth_expectation_anchor"
 
 
-def _module_device(module: torch.nn.Module) -> Optional[torch.device]:
-    for t in module.parameters():
-        return t.device
-    for t in module.buffers():
-        return t.device
-    return None
-
-
 class _MeshGridOnDecoderDevice:
     """``decoder.create_mesh_grid(...)`` with ``device`` set to the decoder's device.
 
@@ -95,7 +88,7 @@ class _MeshGridOnDecoderDevice:
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         fn = type(self.decoder).create_mesh_grid
         bound = inspect.signature(fn).bind(self.decoder, *args, **kwargs)
-        bound.arguments["device"] = _module_device(self.decoder) or torch.device("cpu")
+        bound.arguments["device"] = model_device(self.decoder)
         return fn(*bound.args, **bound.kwargs)
 
 
@@ -201,9 +194,9 @@ class Metric3DAdapter(DepthAdapter):
         keeps its values (row 0: all rows are equal upstream); a missing one is built as upstream does,
         exp(linspace(log min_val, log max_val, num_depth_regressor_anchor)) in float32, non-persistent.
         """
-        fallback = _module_device(self.model) if isinstance(self.model, torch.nn.Module) else None
+        fallback = model_device(self.model, default=None)
         for dec in self._decoders():
-            device = _module_device(dec) or fallback or torch.device("cpu")
+            device = model_device(dec, default=None) or fallback or torch.device("cpu")
             anchor = dec._buffers.get(_ANCHOR)
             if anchor is not None:
                 if anchor.ndim == 2 and anchor.shape[0] == 1 and anchor.device == device:

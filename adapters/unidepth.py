@@ -67,16 +67,15 @@ from typing import Any, Literal, Optional
 
 import torch
 
+from patchwrap.adapter import model_device
 from patchwrap.constraints import InputConstraints
 from patchwrap.registry import register_adapter
 
+from ._common import IMAGENET_MEAN, IMAGENET_STD  # UniDepth's normalisation (unidepth.utils.constants)
 from .base import DepthAdapter, TrainOutput
 
 __all__ = ["UniDepthAdapter", "IMAGENET_MEAN", "IMAGENET_STD", "V1_CANVAS"]
 
-#: UniDepth's normalisation (``unidepth.utils.constants``), RGB in [0, 1].
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 #: ``data.image_shape`` of the released V1 configs (h, w).
 V1_CANVAS = (462, 616)
 _V2_RATIO = (0.5, 2.5)
@@ -161,10 +160,7 @@ class UniDepthAdapter(DepthAdapter):
 
     # ------------------------------------------------------------------------------------------- helpers
     def _device(self) -> torch.device:
-        if isinstance(self.model, torch.nn.Module):
-            for t in self.model.parameters():
-                return t.device
-        return torch.device("cpu")
+        return model_device(self.model)
 
     @property
     def pinhole(self) -> Optional[Callable[..., Any]]:

@@ -3,7 +3,7 @@
 The bundled model (``evals/demo_model/``) is the reproduction's Warp run on the wide preset (120 degrees
 horizontal), stored in float16; ``RECIPE.md`` beside it says how it was made. The demo renders a held-out
 world frame with exact depth, predicts it with the three methods through ``PatchWrapper`` and scores them
-with ``evals.evaluate`` (common pixels, by image thirds), writing ``report.md``, ``summary.json``,
+with ``patchwrap.evals.evaluate`` (common pixels, by image thirds), writing ``report.md``, ``summary.json``,
 ``per_image.csv`` and ``figure_000.png`` (image, ground truth, each method's layout, depth on one colour
 scale and error map).
 """
@@ -15,20 +15,18 @@ from pathlib import Path
 from typing import Any, Optional
 
 import torch
+from patchwrap.adapters.baseline import BaselineAdapter
 
-from adapters.baseline import BaselineAdapter
+from .street_net import DEMO_MODEL, small_net
 
 __all__ = ["DEMO_MODEL", "DEMO_PRESET", "DEMO_PATCH_SIZE", "load_demo_model", "run_demo"]
 
-DEMO_MODEL = Path(__file__).resolve().parent / "demo_model" / "street_warp_resnet10t.safetensors"
 DEMO_PRESET = "wide"
 DEMO_PATCH_SIZE = (256, 384)
 
 
 def load_demo_model(path: Optional[Path] = None) -> BaselineAdapter:
     """The bundled model in its adapter (float32, eval mode; its training focal comes with the weights)."""
-    from .reproduce import small_net
-
     path = DEMO_MODEL if path is None else Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"the bundled demo model is missing: {path} (see evals/demo_model/RECIPE.md)")
@@ -52,9 +50,9 @@ def run_demo(out: Path, *, seed_index: int = 0, model: Optional[Path] = None, th
     adapter = load_demo_model(model)
     item = render_frame(TEST_SEEDS[seed_index], DEMO_PRESET)
     wrappers = {
-        "full": PatchWrapper(adapter, method="full", constraints=adapter.constraints),
-        "crop": PatchWrapper(adapter, method="crop", patch_size=DEMO_PATCH_SIZE, constraints=adapter.constraints),
-        "warp": PatchWrapper(adapter, method="warp", patch_size=DEMO_PATCH_SIZE, constraints=adapter.constraints),
+        "full": PatchWrapper(adapter, method="full"),
+        "crop": PatchWrapper(adapter, method="crop", patch_size=DEMO_PATCH_SIZE),
+        "warp": PatchWrapper(adapter, method="warp", patch_size=DEMO_PATCH_SIZE),
     }
     out = Path(out)
     log = out / "per_image.jsonl"

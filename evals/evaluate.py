@@ -63,7 +63,7 @@ def evaluate(
 ) -> dict[str, Any]:
     """Score every configuration in ``wrappers`` (name -> PatchWrapper) on ``dataset``; returns the summary.
 
-    ``crop`` is a standard evaluation crop (``evals.metrics.crop_mask``); ``figures`` how many images get a
+    ``crop`` is a standard evaluation crop (``patchwrap.evals.metrics.crop_mask``); ``figures`` how many images get a
     qualitative figure. Results land in ``out_dir`` (see the module docstring).
     """
     if not wrappers:

@@ -1,14 +1,14 @@
 """The seed paper's table-1/table-2 experiment on the street world: Full, Crop and Warp models of one
-architecture and budget, trained on ``evals.world`` frames and scored on unseen seeds.
+architecture and budget, trained on ``patchwrap.evals.world`` frames and scored on unseen seeds.
 
 One command per step (the README lists them with the budget):
 
-- ``python -m evals.reproduce data --preset kitti --out outputs/world/kitti_test`` writes a held-out split
+- ``python -m patchwrap.evals.reproduce data --preset kitti --out outputs/world/kitti_test`` writes a held-out split
   (seeds ``TEST_SEEDS``) as a manifest folder for ``patchwrap eval``;
 - ``patchwrap finetune evals/configs/world_kitti_warp.yaml`` trains one run (``world_{preset}_{method}.yaml``);
 - ``patchwrap eval ... --checkpoint full=...,crop=...,warp=...`` scores the three models, each with its method;
-- ``python -m evals.reproduce table outputs/repro/kitti_eval [...]`` prints the tables shaped like the paper's;
-- ``python -m evals.reproduce bundle outputs/repro/world_wide_warp/model.safetensors`` stores a run's weights in
+- ``python -m patchwrap.evals.reproduce table outputs/repro/kitti_eval [...]`` prints the tables shaped like the paper's;
+- ``python -m patchwrap.evals.reproduce bundle outputs/repro/world_wide_warp/model.safetensors`` stores a run's weights in
   float16 as the bundled demo model (``evals/demo_model/``).
 
 ``small_net`` and ``world_split`` are the factories the configs and ``patchwrap eval`` name.
@@ -22,17 +22,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal, Optional
 
-from adapters.baseline import BaselineDepthNet
+from .street_net import DEMO_MODEL, SMALL_NET, small_net
 
 __all__ = ["small_net", "world_split", "table_markdown", "main", "SMALL_NET"]
-
-#: The reproduction's network: the paper's baseline design with a small ResNet (fits the 15 MB demo budget in fp16).
-SMALL_NET = {"encoder": "resnet10t", "decoder_channels": (128, 64, 32, 16, 16)}
-
-
-def small_net() -> BaselineDepthNet:
-    """The reproduction's network with random weights (``module:factory`` for ``patchwrap eval``)."""
-    return BaselineDepthNet(SMALL_NET["encoder"], decoder_channels=SMALL_NET["decoder_channels"])
 
 
 def world_split(preset: str = "kitti", split: Literal["train", "val", "test"] = "train", count: int = 100,
@@ -53,8 +45,6 @@ def bundle(weights: Path, out: Optional[Path] = None) -> Path:
     from safetensors.torch import load_file, save_file
 
     from patchwrap.io import atomic_write
-
-    from .demo import DEMO_MODEL
 
     out = DEMO_MODEL if out is None else Path(out)
     state = load_file(str(weights))
@@ -88,7 +78,7 @@ def table_markdown(summaries: Sequence[tuple[str, dict]]) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evals.reproduce", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m patchwrap.evals.reproduce", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     d = sub.add_parser("data", help="write a held-out world split as a manifest folder")
     d.add_argument("--preset", default="kitti")

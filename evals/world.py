@@ -5,7 +5,7 @@ the ground beyond), axis-aligned boxes (buildings, car bodies and cabins, the bu
 street), vertical cylinders (poles, tree trunks, pedestrians) and spheres (tree crowns), each with a
 material and an albedo. ``cast`` intersects the ray of every pixel with them and keeps the nearest hit;
 ``render`` shades it (Lambertian sun + ambient, metric textures, sky gradient where nothing is hit).
-``StreetWorld`` serves frames in the evaluation item format of ``evals.datasets``; ``write_manifest``
+``StreetWorld`` serves frames in the evaluation item format of ``patchwrap.evals.datasets``; ``write_manifest``
 writes them as a ``manifest.json`` folder.
 
 Convention: world axes are camera-like: x right (across the street), y down, z forward along the street.
@@ -539,7 +539,7 @@ def render_frame(seed: int, preset: str = "kitti") -> dict[str, Any]:
 
 
 class StreetWorld:
-    """Street-world frames as an evaluation data set (the item format of ``evals.datasets``).
+    """Street-world frames as an evaluation data set (the item format of ``patchwrap.evals.datasets``).
 
     Item i is ``render_frame(seeds[i], preset)``. With ``cache_dir``, each frame is cached as
     ``cache_dir/{name}.npz`` (written atomically) and read back from there on later calls.
@@ -581,7 +581,7 @@ class StreetWorld:
 
 def write_manifest(out_dir: PathLike, preset: str, seeds: Iterable[int]) -> Path:
     """Write frames as ``{name}.png`` (RGB), ``{name}_depth.png`` (uint16, metres x 256, 0 = invalid, clipped at
-    255.99 m) and ``manifest.json`` (the format of ``evals.datasets.ManifestDataset``); returns the manifest."""
+    255.99 m) and ``manifest.json`` (the format of ``patchwrap.evals.datasets.ManifestDataset``); returns the manifest."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     entries = []

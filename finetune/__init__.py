@@ -2,7 +2,7 @@
 
 ``PatchDataset`` draws training patches exactly as inference extracts them; ``train(config)`` (or
 ``patchwrap finetune CONFIG.yaml``) fine-tunes a model through its adapter, on one process or under
-``torchrun``; ``finetune.losses`` holds the seed paper's SILog loss and the families' variants.
+``torchrun``; ``patchwrap.finetune.losses`` holds the seed paper's SILog loss and the families' variants.
 """
 
 from .config import ConfigError, TrainConfig, load_config

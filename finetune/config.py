@@ -56,7 +56,7 @@ class ModelConfig(_Section):
     @classmethod
     def _factory(cls, v: str) -> str:
         if ":" not in v or not all(v.split(":", 1)):
-            raise ValueError(f"must be 'module:callable', e.g. adapters.baseline:BaselineDepthNet, got {v!r}")
+            raise ValueError(f"must be 'module:callable', e.g. patchwrap.adapters.baseline:BaselineDepthNet, got {v!r}")
         return v
 
 
@@ -65,7 +65,7 @@ class _DataSource(_Section):
 
 
 class ManifestData(_DataSource):
-    """A folder with ``manifest.json`` (``evals.datasets.ManifestDataset``)."""
+    """A folder with ``manifest.json`` (``patchwrap.evals.datasets.ManifestDataset``)."""
 
     kind: Literal["manifest"]
     path: Path
@@ -109,7 +109,7 @@ class DataConfig(_Section):
 
 
 class PatchConfig(_Section):
-    """How training patches are drawn (``finetune.PatchDataset``); ``size`` and ``focal`` default to what
+    """How training patches are drawn (``patchwrap.finetune.PatchDataset``); ``size`` and ``focal`` default to what
     ``PatchWrapper`` would plan for the first training image under the adapter's constraints."""
 
     method: Literal["warp", "crop", "full"] = "warp"
@@ -176,7 +176,7 @@ class ScheduleConfig(_Section):
 
 class ValidationConfig(_Section):
     """Validation through ``PatchWrapper`` on the ``data.val`` set after every ``every_epochs`` epochs;
-    ``metric`` (an ``evals.metrics`` key) picks the best checkpoint (lower is better, higher for d1-d3)."""
+    ``metric`` (an ``patchwrap.evals.metrics`` key) picks the best checkpoint (lower is better, higher for d1-d3)."""
 
     every_epochs: int = Field(1, ge=1)
     method: Optional[Literal["warp", "crop", "full"]] = None
@@ -230,7 +230,7 @@ def _format(exc: ValidationError, source: str) -> str:
         where = ".".join(str(p) for p in err["loc"]) or "(top level)"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
-            msg = "unknown key (check the spelling; see finetune.config for the keys)"
+            msg = "unknown key (check the spelling; see patchwrap.finetune.config for the keys)"
         elif err["type"] == "missing":
             msg = "required key is missing"
         lines.append(f"  {where}: {msg}")

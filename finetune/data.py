@@ -87,7 +87,7 @@ class PatchDataset(torch.utils.data.Dataset):
         cache_size: int = 4,
     ) -> None:
         if not hasattr(dataset, "__getitem__") or not hasattr(dataset, "__len__"):
-            raise TypeError(f"dataset must be indexable with a length (an evals.datasets reader), got "
+            raise TypeError(f"dataset must be indexable with a length (a patchwrap.evals.datasets reader), got "
                             f"{type(dataset).__name__}")
         if len(dataset) == 0:
             raise ValueError("dataset is empty: there is nothing to draw patches from")

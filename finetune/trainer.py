@@ -1,9 +1,9 @@
-"""``finetune.train(config)``: fine-tune a depth model on warped patches through its adapter.
+"""``patchwrap.finetune.train(config)``: fine-tune a depth model on warped patches through its adapter.
 
 One loop for one process and for ``torchrun --nproc_per_node N`` (DDP: NCCL on GPUs, gloo on CPU; a
 ``DistributedSampler`` splits each epoch; rank 0 alone validates and writes). The adapter's
 ``forward_train`` is wrapped in ``TrainForward``, a module whose ``forward`` runs it, so DDP reduces
-its gradients. The network sees exactly what it sees at inference: the patch of ``finetune.PatchDataset``
+its gradients. The network sees exactly what it sees at inference: the patch of ``patchwrap.finetune.PatchDataset``
 through ``patchwrap.model_input`` (padding to the stride; never a resize that would change the focal a
 camera-less model must see).
 
@@ -37,9 +37,9 @@ from typing import Any, Optional, Union
 import numpy as np
 import torch
 import torch.distributed as dist
+from patchwrap.adapters.base import DepthAdapter
 from torch import nn
 
-from adapters.base import DepthAdapter
 from patchwrap.camera import Intrinsics
 from patchwrap.io import atomic_write, write_json
 from patchwrap.layout import plan_layout
@@ -62,8 +62,8 @@ _AMP = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def build_dataset(cfg: DatasetConfig) -> Sequence[dict[str, Any]]:
-    """The data set a config section names (an ``evals.datasets`` reader or a factory's), subset by ``indices``."""
-    from evals import datasets as d
+    """The data set a config section names (an ``patchwrap.evals.datasets`` reader or a factory's), subset by ``indices``."""
+    from patchwrap.evals import datasets as d
 
     if cfg.kind == "manifest":
         ds = d.ManifestDataset(cfg.path)
@@ -373,12 +373,13 @@ def _set_train_mode(module: TrainForward, freeze_norm: bool, freeze_encoder: boo
 
 
 def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, device: torch.device) -> dict[str, float]:
-    from evals.metrics import aggregate, depth_metrics
+    from patchwrap.evals.metrics import aggregate, depth_metrics
+
     from patchwrap.wrapper import PatchWrapper
 
     v = cfg.validation
     method = v.method or cfg.patches.method
-    opts: dict[str, Any] = dict(method=method, batch_size=v.batch_size, device=device, constraints=adapter.constraints,
+    opts: dict[str, Any] = dict(method=method, batch_size=v.batch_size, device=device,
                                 padding=cfg.patches.padding, rotation=cfg.patches.rotation)
     if method != "full" and size is not None:
         opts["patch_size"] = size
@@ -399,7 +400,7 @@ def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, dev
 
 
 def _mark_training_focal(model: Any, focal: Optional[float]) -> None:
-    """A camera-less net that keeps its training focal as a ``focal`` buffer (``adapters.baseline``) gets it."""
+    """A camera-less net that keeps its training focal as a ``focal`` buffer (``patchwrap.adapters.baseline``) gets it."""
     buf = getattr(model, "focal", None)
     if focal is not None and isinstance(buf, torch.Tensor) and buf.numel() == 1 and buf.dtype.is_floating_point:
         with torch.no_grad():

@@ -129,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--frame", type=int, default=0, help="which held-out world frame (0, 1, ...)")
     t = sub.add_parser("finetune", help="fine-tune a depth model on warped patches (a YAML or JSON config; "
                                         "under torchrun: DDP)")
-    t.add_argument("config", type=Path, help="config file (see finetune.config and the README)")
+    t.add_argument("config", type=Path, help="config file (see patchwrap.finetune.config and the README)")
     t.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in the config's out_dir")
     e = sub.add_parser("eval", help="score full / crop / warp of one model on a data set (a manifest.json folder)")
     e.add_argument("data", type=Path, help="folder with manifest.json (or the file itself)")
@@ -153,8 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_eval(args: argparse.Namespace) -> dict:
-    from evals.datasets import ManifestDataset
-    from evals.evaluate import evaluate
+    from patchwrap.evals.datasets import ManifestDataset
+    from patchwrap.evals.evaluate import evaluate
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in ("full", "crop", "warp")]
@@ -200,12 +200,11 @@ def _wrapper(args: argparse.Namespace) -> PatchWrapper:
     if args.constraints is not None:
         options["constraints"] = InputConstraints.model_validate_json(args.constraints)
     if args.adapter is not None:
+        wrapper = PatchWrapper.from_adapter(args.adapter, model, **options)
         if args.checkpoint is not None:
-            # loaded before the wrapper reads the adapter's constraints: a checkpoint may carry its training focal
-            from .registry import get_adapter
-
-            print(get_adapter(args.adapter)(model).load_checkpoint(args.checkpoint))
-        return PatchWrapper.from_adapter(args.adapter, model, **options)
+            # the wrapper plans from the adapter's current constraints: a checkpoint may carry its training focal
+            print(wrapper.model.load_checkpoint(args.checkpoint))
+        return wrapper
     if args.checkpoint is not None:
         raise ValueError("--checkpoint needs --adapter (the adapter knows the family's checkpoint layout)")
     return PatchWrapper(model, **options)
@@ -296,7 +295,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 print(f"{name:<20} {doc}\n{'':<20} constraints: {constraints}")
             return 0
         if args.command == "demo":
-            from evals.demo import run_demo
+            from patchwrap.evals.demo import run_demo
 
             summary = run_demo(args.out, seed_index=args.frame)
             print(summary["report"])
@@ -304,7 +303,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                   "per_image.csv, figure_000.png")
             return 0
         if args.command == "finetune":
-            from finetune import train
+            from patchwrap.finetune import train
 
             weights = train(args.config, resume=args.resume)
             print(f"fine-tuned weights: {weights}")

@@ -2,22 +2,38 @@
 
 Adapters also arrive through the ``importlib.metadata`` entry-point group ``patchwrap.adapters``
 (name = adapter name, value = ``module:Class``), loaded lazily the first time the registry is
-read. patchwrap's own adapters are declared the same way in its ``pyproject.toml``. A plugin that
-fails to import is reported under its entry-point name (``plugin_errors()`` and a warning) and
-never hides the others.
+read. patchwrap's own adapters are known to this module (``BUILTIN_ADAPTERS``), so they resolve from
+a source checkout without install metadata; each is imported only when it is asked for. A plugin
+that fails to import is reported under its entry-point name (``plugin_errors()`` and a warning) and
+never hides the others. Every read and write holds one lock: threads may plan and predict at once.
 """
 
 from __future__ import annotations
 
+import importlib
+import threading
 import warnings
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
-__all__ = ["ENTRY_POINT_GROUP", "register_adapter", "get_adapter", "list_adapters", "plugin_errors", "reload_plugins",
+__all__ = ["ENTRY_POINT_GROUP", "BUILTIN_ADAPTERS", "register_adapter", "get_adapter", "list_adapters", "plugin_errors",
+           "reload_plugins",
            "import_object"]
 
 ENTRY_POINT_GROUP = "patchwrap.adapters"
+
+#: patchwrap's own adapters: name -> ``module:Class``, imported on first use (no entry point needed).
+BUILTIN_ADAPTERS = {
+    "callable": "patchwrap.adapter:CallableAdapter",
+    "metric3d": "patchwrap.adapters.metric3d:Metric3DAdapter",
+    "unidepth": "patchwrap.adapters.unidepth:UniDepthAdapter",
+    "newcrfs": "patchwrap.adapters.newcrfs:NeWCRFsAdapter",
+    "dpt": "patchwrap.adapters.dpt:DPTAdapter",
+    "depth_anything_v2": "patchwrap.adapters.depth_anything_v2:DepthAnythingV2Adapter",
+    "hf": "patchwrap.adapters.hf:HFDepthAdapter",
+    "baseline": "patchwrap.adapters.baseline:BaselineAdapter",
+}
 
 T = TypeVar("T")
 
@@ -25,6 +41,7 @@ _registry: dict[str, Any] = {}
 _entry_points: dict[str, Any] = {}
 _errors: dict[str, str] = {}
 _scanned = False
+_lock = threading.RLock()
 
 
 def register_adapter(name: str) -> Callable[[T], T]:
@@ -36,7 +53,8 @@ def register_adapter(name: str) -> Callable[[T], T]:
         raise ValueError(f"adapter name must be an identifier-like string, got {name!r}")
 
     def decorate(obj: T) -> T:
-        _add(name, obj)
+        with _lock:
+            _add(name, obj)
         return obj
 
     return decorate
@@ -55,70 +73,96 @@ def _qualname(obj: Any) -> str:
 
 def _scan() -> None:
     global _scanned
-    if _scanned:
-        return
-    _scanned = True
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        _entry_points.setdefault(ep.name, ep)
+    with _lock:
+        if _scanned:
+            return
+        _scanned = True
+        for ep in entry_points(group=ENTRY_POINT_GROUP):
+            _entry_points.setdefault(ep.name, ep)
+
+
+# Modules are imported outside the lock (an adapter module's decorator takes it while Python holds that
+# module's import lock; holding both in the other order in another thread would deadlock).
+
+
+def _load_builtin(name: str) -> Any:
+    module_name, _, attr = BUILTIN_ADAPTERS[name].partition(":")
+    obj = getattr(importlib.import_module(module_name), attr)
+    with _lock:
+        _add(name, obj)
+    return obj
 
 
 def _load(name: str) -> Any:
-    ep = _entry_points.get(name)
+    with _lock:
+        ep = _entry_points.get(name)
     if ep is None:
         return None
     try:
         obj = ep.load()
     except Exception as exc:  # a broken plugin must not hide the others
-        _errors[name] = f"{type(exc).__name__}: {exc}"
+        with _lock:
+            _errors[name] = f"{type(exc).__name__}: {exc}"
+            _entry_points.pop(name, None)
         warnings.warn(f"patchwrap adapter plugin {name!r} ({ep.value}) failed to load: {_errors[name]}",
                       RuntimeWarning, stacklevel=3)
-        del _entry_points[name]
         return None
-    del _entry_points[name]
-    _add(name, obj)
+    with _lock:
+        _entry_points.pop(name, None)
+        _add(name, obj)
     return obj
 
 
 def get_adapter(name: str) -> Any:
     """The adapter class registered under ``name`` (built-in, decorated, or from an entry point)."""
     _scan()
-    if name in _registry:
-        return _registry[name]
+    with _lock:
+        if name in _registry:
+            return _registry[name]
+    if name in BUILTIN_ADAPTERS:
+        return _load_builtin(name)
     if _load(name) is not None:
-        return _registry[name]
-    if name in _errors:
-        raise ValueError(f"adapter {name!r} failed to load: {_errors[name]}")
+        with _lock:
+            return _registry[name]
+    with _lock:
+        error = _errors.get(name)
+    if error is not None:
+        raise ValueError(f"adapter {name!r} failed to load: {error}")
     raise ValueError(f"unknown adapter {name!r}; available: {', '.join(list_adapters()) or 'none'}")
 
 
 def list_adapters() -> list[str]:
     """Names of the adapters that load, sorted (plugins that fail are in ``plugin_errors()``)."""
     _scan()
-    for name in list(_entry_points):
-        if name not in _registry:
-            _load(name)
-    return sorted(_registry)
+    for name in BUILTIN_ADAPTERS:
+        get_adapter(name)
+    with _lock:
+        pending = [name for name in _entry_points if name not in _registry]
+    for name in pending:
+        _load(name)
+    with _lock:
+        return sorted(_registry)
 
 
 def plugin_errors() -> dict[str, str]:
     """Entry-point name -> error, for every plugin that failed to import."""
-    return dict(_errors)
+    with _lock:
+        return dict(_errors)
 
 
 def reload_plugins() -> None:
     """Scan the entry points again (after installing a plugin at run time); loaded adapters stay."""
     global _scanned
-    _scanned = False
-    _entry_points.clear()
-    _errors.clear()
+    with _lock:
+        _scanned = False
+        _entry_points.clear()
+        _errors.clear()
     _scan()
 
 
 def import_object(spec: str, what: str = "factory") -> Any:
     """The object named by ``module:attr`` (``attr`` may be dotted), the entry-point syntax; ``what`` names
     the option in errors."""
-    import importlib
-
     if not isinstance(spec, str) or ":" not in spec:
         raise ValueError(f"{what} must be 'module:factory' (a callable, e.g. patchwrap.synthetic:distance_oracle), got {spec!r}")
     module_name, attr = spec.split(":", 1)

@@ -1,14 +1,14 @@
 """``PatchWrapper(model).predict(image, K)``: plan, extract, predict per patch, re-project and merge.
 
 ``predict_patches`` does the work on normalised inputs; ``PatchWrapper`` validates its settings
-once, caches layouts per (image size, K) and converts inputs and outputs (numpy in, numpy out).
+once, plans from the model's current constraints, caches layouts per (image size, constraints, K
+within a tolerance; ``patchwrap.cache``) and converts inputs and outputs (numpy in, numpy out).
 """
 
 from __future__ import annotations
 
 import inspect
 import warnings
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Optional, Union
@@ -16,6 +16,8 @@ from typing import Any, Literal, Optional, Union
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from .adapter import CallableAdapter, PatchModel, as_patch_model, model_device
+from .cache import ToleranceCache
 from .constraints import InputConstraints
 from .extract import extract_patch_batch
 from .geometry import Rotation
@@ -25,8 +27,6 @@ from .model_input import plan_model_input
 from .validation import check_image, check_intrinsics_batch, check_layout_options
 
 __all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model"]
-
-PatchModel = Callable[[torch.Tensor, torch.Tensor], Any]
 
 
 class WrapperSettings(BaseModel):
@@ -65,28 +65,6 @@ class DepthPrediction:
     coverage: Any
     spread: Any
     layout: Union[PatchLayout, list[PatchLayout]]
-
-
-def as_patch_model(model: Callable) -> PatchModel:
-    """The model as ``f(images, K_patches)``: a callable taking one argument gets images only."""
-    target = model.forward if isinstance(model, torch.nn.Module) else model
-    try:
-        params = inspect.signature(target).parameters.values()
-    except (TypeError, ValueError):
-        return model
-    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
-    if any(p.kind == p.VAR_POSITIONAL for p in params) or len(positional) >= 2:
-        return model
-    return lambda images, K: model(images)
-
-
-def _model_device(model: Any) -> torch.device:
-    if isinstance(model, torch.nn.Module):
-        for t in model.parameters():
-            return t.device
-        for t in model.buffers():
-            return t.device
-    return torch.device("cpu")
 
 
 def _split_output(out: Any, b: int, size: tuple[int, int]) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
@@ -180,7 +158,7 @@ class PatchWrapper:
     The model is called as ``model(images, K_patches)`` with images (b, 3, h, w) float32 RGB in
     [0, 1] and K_patches (b, 3, 3) float32 on its device, and returns (b, h, w) / (b, 1, h, w) metric
     z-depth of the patch camera, or a dict with ``"depth"`` and optionally ``"confidence"``. A callable
-    taking one argument gets images only. A model that is not an adapter (``adapters.DepthAdapter``)
+    taking one argument gets images only. A model that is not an adapter (``patchwrap.DepthAdapter``)
     runs through the ``callable`` adapter with ``constraints``. ``method`` is ``"warp"`` (rotated patch cameras, the seed
     paper's method), ``"crop"`` or ``"full"`` (the whole image through the same path: the baseline).
     """
@@ -207,26 +185,34 @@ class PatchWrapper:
     ) -> None:
         if not callable(model):
             raise TypeError(f"model must be callable (a torch.nn.Module or a function), got {type(model).__name__}")
-        if constraints is None:
-            own = getattr(model, "constraints", None)
-            constraints = own if isinstance(own, InputConstraints) else InputConstraints()
+        if constraints is not None and not isinstance(constraints, InputConstraints):
+            raise TypeError(f"constraints must be an InputConstraints or None, got {type(constraints).__name__}")
         if isinstance(dtype, torch.dtype):
             dtype = str(dtype).replace("torch.", "")
+        if getattr(model, "constraints", None) is None or not callable(getattr(model, "forward_train", None)):
+            # a bare callable runs through the `callable` adapter, with the constraints it carries or is given
+            own = getattr(model, "constraints", None)
+            model = CallableAdapter(model, constraints or (own if isinstance(own, InputConstraints) else None))
+        self.model = model
+        self._constraints = constraints
         patch_size = check_layout_options(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
-                                          rows=rows, padding=padding, rotation=rotation, constraints=constraints)
+                                          rows=rows, padding=padding, rotation=rotation, constraints=self.constraints)
         self.settings = WrapperSettings(
             method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows, padding=padding,
             rotation=rotation, batch_size=batch_size, weight=weight, dtype=dtype, invalid_depth=invalid_depth,
         )
-        if getattr(model, "constraints", None) is None or not callable(getattr(model, "forward_train", None)):
-            from adapters.callable import CallableAdapter  # a bare callable runs through the `callable` adapter
-
-            model = CallableAdapter(model, constraints)
-        self.model = model
-        self.constraints = constraints
-        self.device = torch.device(device) if device is not None else _model_device(model)
+        self.device = torch.device(device) if device is not None else model_device(model)
         self._call = as_patch_model(model)
-        self._layouts: OrderedDict[tuple, PatchLayout] = OrderedDict()
+        self._layouts: ToleranceCache[PatchLayout] = ToleranceCache(self._CACHE_SIZE)
+
+    @property
+    def constraints(self) -> InputConstraints:
+        """What the next layout is planned with: the ``constraints`` given, else the adapter's, read now.
+
+        An adapter may derive its constraints from its model's state (the baseline's training focal
+        lives in a buffer a checkpoint sets), so they are read at every plan, never copied.
+        """
+        return self._constraints if self._constraints is not None else self.model.constraints
 
     @classmethod
     def from_adapter(cls, name: str, model: Any, **options: Any) -> PatchWrapper:
@@ -234,7 +220,7 @@ class PatchWrapper:
 
         ``options`` holds the adapter's own options (those its constructor names, e.g. a domain
         preset) and PatchWrapper's (``method``, ``patch_size``, ``batch_size``, ...) in one call;
-        the wrapper plans with the adapter's constraints unless ``constraints`` is given.
+        the wrapper plans with the adapter's current constraints unless ``constraints`` is given.
         """
         from .registry import get_adapter
 
@@ -250,30 +236,31 @@ class PatchWrapper:
             raise TypeError(f"unknown option(s) {', '.join(unknown)} for adapter {name!r}: adapter options are "
                             f"{', '.join(sorted(accepted)) or 'none'}; wrapper options are "
                             f"{', '.join(sorted(wrapper_names))}")
-        adapter = adapter_cls(model, **adapter_opts)
-        wrapper_opts.setdefault("constraints", adapter.constraints)
-        return cls(adapter, **wrapper_opts)
+        return cls(adapter_cls(model, **adapter_opts), **wrapper_opts)
 
-    def plan(self, image_size: tuple[int, int], K: Any) -> PatchLayout:
-        """The layout this wrapper uses for an image of ``image_size`` = (H, W) and camera ``K`` (cached)."""
+    def plan(self, image_size: tuple[int, int], K: Any, constraints: Optional[InputConstraints] = None) -> PatchLayout:
+        """The layout for an image of ``image_size`` = (H, W) seen by ``K``, under ``constraints`` (default:
+        the current ones). Cached per (size, constraints) and K within a relative 1e-7 (``patchwrap.cache``)."""
+        return self._layout(image_size, K, self.constraints if constraints is None else constraints)
+
+    def _layout(self, image_size: tuple[int, int], K: Any, constraints: InputConstraints) -> PatchLayout:
         (K_np,) = check_intrinsics_batch(K, 1)
-        key = (tuple(int(v) for v in image_size), K_np.tobytes())
-        if key in self._layouts:
-            self._layouts.move_to_end(key)
-            return self._layouts[key]
+        size = (int(image_size[0]), int(image_size[1]))
         s = self.settings
-        layout = plan_layout(
-            key[0], K_np, constraints=self.constraints, method=s.method, patch_size=s.patch_size,
-            num_patches=s.num_patches, focal=s.focal, rows=s.rows, padding=s.padding, rotation=s.rotation,
-        )
-        render = self.constraints.render_focal
-        if s.method == "crop" and render is not None and abs(layout.focal / render - 1) > 0.01:
+        planned = []
+
+        def build() -> PatchLayout:
+            planned.append(True)
+            return plan_layout(size, K_np, constraints=constraints, method=s.method, patch_size=s.patch_size,
+                               num_patches=s.num_patches, focal=s.focal, rows=s.rows, padding=s.padding,
+                               rotation=s.rotation)
+
+        layout = self._layouts.get((size, constraints), (K_np,), build)
+        render = constraints.render_focal
+        if planned and s.method == "crop" and render is not None and abs(layout.focal / render - 1) > 0.01:
             warnings.warn(f"crop patches keep the image focal f={layout.focal:.1f}, but the model expects "
                           f"render_focal={render:.1f}: its metric depth will be about {render / layout.focal:.2f} "
                           "times off (use method='warp')", RuntimeWarning, stacklevel=3)
-        self._layouts[key] = layout
-        if len(self._layouts) > self._CACHE_SIZE:
-            self._layouts.popitem(last=False)
         return layout
 
     def predict(self, image: Any, K: Any) -> DepthPrediction:
@@ -286,13 +273,14 @@ class PatchWrapper:
         batch, was_numpy, batched = check_image(image, "image")
         Ks = check_intrinsics_batch(K, batch.shape[0], "K")
         H_img, W_img = batch.shape[-2:]
-        layouts = [self.plan((H_img, W_img), k) for k in Ks]
+        constraints = self.constraints
+        layouts = [self._layout((H_img, W_img), k, constraints) for k in Ks]
         was_training = isinstance(self.model, torch.nn.Module) and self.model.training
         if was_training:
             self.model.eval()
         try:
             with torch.no_grad():
-                merged = predict_patches(self._call, batch, layouts, constraints=self.constraints,
+                merged = predict_patches(self._call, batch, layouts, constraints=constraints,
                                          settings=self.settings, device=self.device)
         finally:
             if was_training:

@@ -24,11 +24,11 @@ import timm
 import torch
 import torch.nn.functional as F
 from conftest import require_data
+from patchwrap.adapters.depth_anything_v2 import DepthAnythingV2Adapter
+from patchwrap.adapters.dpt import DPTAdapter
+from patchwrap.adapters.newcrfs import NeWCRFsAdapter
 from torch import nn
 
-from adapters.depth_anything_v2 import DepthAnythingV2Adapter
-from adapters.dpt import DPTAdapter
-from adapters.newcrfs import NeWCRFsAdapter
 from patchwrap import InputConstraints, PatchWrapper
 from patchwrap.model_input import plan_model_input
 from patchwrap.registry import get_adapter
@@ -459,7 +459,7 @@ def test_input_goes_to_the_model_dtype_and_bad_sizes_are_refused(family):
 
 def test_inputs_follow_the_model_to_its_device_and_dtype():
     """The adapters feed the model on the device and in the dtype of its parameters (whatever the images')."""
-    from adapters._common import normalised
+    from patchwrap.adapters._common import normalised
 
     model = nn.Conv2d(3, 1, 1).to(device="meta", dtype=torch.float16)
     x = normalised(torch.rand(1, 3, 14, 28), model, *IMAGENET, 14, "test")

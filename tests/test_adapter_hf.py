@@ -24,6 +24,7 @@ import torch.nn.functional as F
 pytest.importorskip("transformers", reason="transformers is not installed (pip install 'patchwrap[hf]'): "
                                            "the hf adapter cannot be exercised on the real classes")
 
+from patchwrap.adapters.hf import HFDepthAdapter  # noqa: E402
 from transformers import (  # noqa: E402
     BeitConfig,
     DepthAnythingConfig,
@@ -37,7 +38,6 @@ from transformers import (  # noqa: E402
     ZoeDepthForDepthEstimation,
 )
 
-from adapters.hf import HFDepthAdapter  # noqa: E402
 from patchwrap import PatchWrapper  # noqa: E402
 from patchwrap.registry import get_adapter  # noqa: E402
 
@@ -140,11 +140,11 @@ def test_import_does_not_import_transformers_and_missing_transformers_gives_inst
     (tmp_path / "config.json").write_text(json.dumps({"model_type": "dpt"}))
     code = (
         "import sys\n"
-        "import adapters.hf\n"
-        "assert 'transformers' not in sys.modules, 'importing adapters.hf imported transformers'\n"
+        "import patchwrap.adapters.hf\n"
+        "assert 'transformers' not in sys.modules, 'importing patchwrap.adapters.hf imported transformers'\n"
         "sys.modules['transformers'] = None  # as if it were not installed\n"
         "try:\n"
-        f"    adapters.hf.HFDepthAdapter.from_pretrained_local({str(tmp_path)!r})\n"
+        f"    patchwrap.adapters.hf.HFDepthAdapter.from_pretrained_local({str(tmp_path)!r})\n"
         "except ImportError as e:\n"
         "    assert \"pip install 'patchwrap[hf]'\" in str(e), str(e)\n"
         "else:\n"

@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from patchwrap.adapters.metric3d import Metric3DAdapter
 from torch import nn
 
-from adapters.metric3d import Metric3DAdapter
 from patchwrap import InputConstraints, PatchWrapper
 from patchwrap.model_input import plan_model_input
 from patchwrap.registry import get_adapter

@@ -32,7 +32,7 @@ def test_every_builtin_is_registered_and_loads():
     assert set(BUILTINS) <= set(names)
     assert not {n: e for n, e in plugin_errors().items() if n in BUILTINS}
     for name in BUILTINS:
-        assert get_adapter(name).__module__.startswith("adapters.")
+        assert get_adapter(name).__module__.startswith(("patchwrap.adapters.", "patchwrap.adapter"))
 
 
 def test_from_adapter_routes_a_shared_option_to_the_adapter():
@@ -56,7 +56,7 @@ def test_crop_warns_when_the_model_needs_another_focal():
 
 
 def test_a_bare_callable_runs_through_the_callable_adapter():
-    from adapters import CallableAdapter
+    from patchwrap.adapters import CallableAdapter
 
     net = TinyNet()
     wrapper = PatchWrapper(net, patch_size=(96, 160))

@@ -6,10 +6,9 @@ import argparse
 
 import pytest
 import torch
+from patchwrap.adapters import CallableAdapter
+from patchwrap.adapters.checkpoint import load_into, read_state_dict
 from safetensors.torch import save_file
-
-from adapters import CallableAdapter
-from adapters.checkpoint import load_into, read_state_dict
 
 
 def net() -> torch.nn.Module:

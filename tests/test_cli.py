@@ -110,9 +110,8 @@ def test_load_factory_calls_the_factory():
 def test_eval_takes_one_checkpoint_per_method_and_its_training_focal(tmp_path, capsys):
     import torch
     from conftest import require_data
+    from patchwrap.adapters.baseline import BaselineDepthNet
     from safetensors.torch import save_model
-
-    from adapters.baseline import BaselineDepthNet
 
     data = require_data("kitti_raw")
     files = {}
@@ -122,7 +121,7 @@ def test_eval_takes_one_checkpoint_per_method_and_its_training_focal(tmp_path, c
             net.head.weight.zero_()  # a constant map: which checkpoint ran is told by the depth it gives
         files[method] = tmp_path / f"{method}.safetensors"
         save_model(net, str(files[method]))
-    argv = ["eval", str(data), "--model", "adapters.baseline:BaselineDepthNet", "--adapter", "baseline", "--methods",
+    argv = ["eval", str(data), "--model", "patchwrap.adapters.baseline:BaselineDepthNet", "--adapter", "baseline", "--methods",
             "full,warp", "--checkpoint", f"full={files['full']},warp={files['warp']}", "--figures", "0",
             "--out", str(tmp_path / "eval")]
     assert main(argv) == 0

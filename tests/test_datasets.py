@@ -1,4 +1,4 @@
-"""evals.datasets: every reader on small files written in its real layout, and the manifests of ../shared/data."""
+"""patchwrap.evals.datasets: every reader on small files written in its real layout, and the manifests of ../shared/data."""
 
 from __future__ import annotations
 
@@ -8,8 +8,7 @@ import cv2
 import numpy as np
 import pytest
 from conftest import SHARED_DATA, require_data
-
-from evals.datasets import NYU_K, Cityscapes, KITTIEigen, ManifestDataset, NYUv2
+from patchwrap.evals.datasets import NYU_K, Cityscapes, KITTIEigen, ManifestDataset, NYUv2
 
 RGB = (np.arange(4 * 6 * 3) % 256).astype(np.uint8).reshape(4, 6, 3)
 

@@ -7,10 +7,9 @@ import time
 
 import numpy as np
 import pytest
-
-from evals.demo import DEMO_MODEL, DEMO_PATCH_SIZE, DEMO_PRESET, load_demo_model
-from evals.metrics import depth_metrics
-from evals.world import TEST_SEEDS, TRAIN_SEEDS, render_frame
+from patchwrap.evals.demo import DEMO_MODEL, DEMO_PATCH_SIZE, DEMO_PRESET, load_demo_model
+from patchwrap.evals.metrics import depth_metrics
+from patchwrap.evals.world import TEST_SEEDS, TRAIN_SEEDS, render_frame
 
 
 def test_bundled_model_is_small_and_carries_its_training_focal():

@@ -1,4 +1,4 @@
-"""evals.evaluate and `patchwrap eval`: oracles score perfectly, common pixels, resuming."""
+"""patchwrap.evals.evaluate and `patchwrap eval`: oracles score perfectly, common pixels, resuming."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import json
 
 import cv2
 import numpy as np
+from patchwrap.evals.evaluate import evaluate
 
-from evals.evaluate import evaluate
 from patchwrap import PatchWrapper
 from patchwrap.cli import main
 from patchwrap.synthetic import DistanceOracle, demo_camera, render_scene

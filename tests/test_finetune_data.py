@@ -1,4 +1,4 @@
-"""finetune.data.PatchDataset: ground truth through the patch camera, flip equivariance, determinism, coverage."""
+"""patchwrap.finetune.data.PatchDataset: ground truth through the patch camera, flip equivariance, determinism, coverage."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 from conftest import require_data
+from patchwrap.evals.datasets import ManifestDataset
+from patchwrap.finetune.data import PatchDataset
 
-from evals.datasets import ManifestDataset
-from finetune.data import PatchDataset
 from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, make_patch, plan_layout
 from patchwrap.geometry import fraction_outside
 

@@ -1,4 +1,4 @@
-"""Every family trains through ``finetune.train``: its adapter's ``forward_train``, its own loss, both
+"""Every family trains through ``patchwrap.finetune.train``: its adapter's ``forward_train``, its own loss, both
 learning-rate groups updated, and weights that load back through the adapter.
 
 The family models are the adapters' stand-ins (third-party code that cannot be installed in CI; they
@@ -12,11 +12,11 @@ import json
 import pytest
 import torch
 from conftest import SHARED_DATA, require_data
+from patchwrap.finetune import train
 from safetensors.torch import load_file
 from test_adapter_unidepth import FakeCamera
 from torch import nn
 
-from finetune import train
 from patchwrap.registry import get_adapter, import_object
 
 

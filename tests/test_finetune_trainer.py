@@ -1,4 +1,4 @@
-"""finetune.train: a small fine-tuning run learns, kill + resume is exact, torchrun DDP equals one process,
+"""patchwrap.finetune.train: a small fine-tuning run learns, kill + resume is exact, torchrun DDP equals one process,
 config errors are readable."""
 
 from __future__ import annotations
@@ -15,14 +15,13 @@ import numpy as np
 import pytest
 import torch
 from conftest import SHARED_DATA, require_data
+from patchwrap.adapters.baseline import BaselineAdapter, BaselineDepthNet
+from patchwrap.evals.datasets import ManifestDataset
+from patchwrap.evals.metrics import depth_metrics
+from patchwrap.finetune import ConfigError, latest_checkpoint, load_config, train
+from patchwrap.finetune.config import ScheduleConfig
+from patchwrap.finetune.schedules import lr_factor
 from safetensors.torch import load_file
-
-from adapters.baseline import BaselineAdapter, BaselineDepthNet
-from evals.datasets import ManifestDataset
-from evals.metrics import depth_metrics
-from finetune import ConfigError, latest_checkpoint, load_config, train
-from finetune.config import ScheduleConfig
-from finetune.schedules import lr_factor
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI = str(SHARED_DATA / "kitti_raw")
@@ -30,7 +29,7 @@ KITTI = str(SHARED_DATA / "kitti_raw")
 
 def tiny_net() -> dict:
     """The seed paper's baseline network, ResNet-18 with a slim decoder (random init)."""
-    return {"factory": "adapters.baseline:BaselineDepthNet", "adapter": "baseline",
+    return {"factory": "patchwrap.adapters.baseline:BaselineDepthNet", "adapter": "baseline",
             "kwargs": {"encoder": "resnet18", "decoder_channels": [64, 32, 16, 16, 8]}}
 
 
@@ -81,8 +80,8 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 
 def _fixed_patch_loss(adapter, size: tuple[int, int]) -> float:
     """SILog of the adapter on a fixed set of training patches (no augmentation), in eval mode."""
-    from finetune import PatchDataset, SILogLoss
-    from finetune.trainer import _Subset
+    from patchwrap.finetune import PatchDataset, SILogLoss
+    from patchwrap.finetune.trainer import _Subset
 
     ds = PatchDataset(_Subset(ManifestDataset(KITTI), [0, 1]), patch_size=size, patches_per_image=12, padding=0.1,
                       augment=False, seed=123, fill=adapter.constraints.pad_value)

@@ -1,4 +1,4 @@
-"""finetune.losses against hand computation."""
+"""patchwrap.finetune.losses against hand computation."""
 
 from __future__ import annotations
 
@@ -6,8 +6,7 @@ import math
 
 import pytest
 import torch
-
-from finetune.losses import CanonicalL1Loss, NoValidPixelsError, ScaleInvariantLoss, SILogLoss
+from patchwrap.finetune.losses import CanonicalL1Loss, NoValidPixelsError, ScaleInvariantLoss, SILogLoss
 
 
 def test_silog_matches_the_bts_code_form():

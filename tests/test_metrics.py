@@ -1,4 +1,4 @@
-"""evals.metrics: hand-computed values, an independent implementation, crops and regions."""
+"""patchwrap.evals.metrics: hand-computed values, an independent implementation, crops and regions."""
 
 from __future__ import annotations
 
@@ -7,12 +7,11 @@ import math
 import numpy as np
 import pytest
 import torch
-
-from evals.metrics import METRIC_KEYS, aggregate, crop_mask, depth_metrics, region_masks
+from patchwrap.evals.metrics import METRIC_KEYS, aggregate, crop_mask, depth_metrics, region_masks
 
 
 def reference(pred, gt, min_depth=1e-3, max_depth=80.0):
-    """A plain loop over pixels, written independently of evals.metrics."""
+    """A plain loop over pixels, written independently of patchwrap.evals.metrics."""
     ratios, abs_rel, sq_rel, sq, e, log10 = [], [], [], [], [], []
     for p, g in zip(pred.ravel().tolist(), gt.ravel().tolist()):
         if not (p > 0) or not (min_depth < g < max_depth):

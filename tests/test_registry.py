@@ -39,7 +39,7 @@ def make_plugin_distribution(root, modules: dict[str, str], entry_points: dict[s
 
 TOY = """
     import torch
-    from adapters.base import DepthAdapter, TrainOutput
+    from patchwrap.adapters.base import DepthAdapter, TrainOutput
     from patchwrap.constraints import InputConstraints
 
     class ToyAdapter(DepthAdapter):
@@ -61,7 +61,7 @@ TOY = """
 def test_builtin_adapters_are_found_through_entry_points(clean_registry):
     names = list_adapters()
     assert "callable" in names
-    from adapters.callable import CallableAdapter
+    from patchwrap.adapters.callable import CallableAdapter
 
     assert get_adapter("callable") is CallableAdapter
     assert names.count("callable") == 1

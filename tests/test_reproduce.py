@@ -1,13 +1,12 @@
-"""evals.reproduce: the world splits, the bundled-weights export and the tables."""
+"""patchwrap.evals.reproduce: the world splits, the bundled-weights export and the tables."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
+from patchwrap.evals.reproduce import bundle, small_net, table_markdown, world_split
 from safetensors.torch import load_file, save_model
-
-from evals.reproduce import bundle, small_net, table_markdown, world_split
 
 
 def test_world_splits_are_disjoint_and_sized():
@@ -39,7 +38,7 @@ def test_bundle_stores_float16_that_loads_back(tmp_path):
 
 
 def _other_net(tmp_path):
-    from adapters.baseline import BaselineDepthNet
+    from patchwrap.adapters.baseline import BaselineDepthNet
 
     save_model(BaselineDepthNet("resnet18"), str(tmp_path / "other.safetensors"))
     return tmp_path / "other.safetensors"

@@ -8,9 +8,8 @@ import math
 
 import numpy as np
 import pytest
-
-from evals import world
-from evals.datasets import ManifestDataset
+from patchwrap.evals import world
+from patchwrap.evals.datasets import ManifestDataset
 
 SEED = 12
 

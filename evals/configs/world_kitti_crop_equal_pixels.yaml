@@ -1,11 +1,11 @@
 # Street-world reproduction of the seed paper's table 1: the crop model on the kitti preset.
 # The same run with the pixel budget of the full model's 200 steps instead of the same number of steps.
 #   .venv/bin/patchwrap finetune evals/configs/world_kitti_crop_equal_pixels.yaml
-model: {factory: evals.reproduce:small_net, adapter: baseline}
+model: {factory: patchwrap.evals.reproduce:small_net, adapter: baseline}
 data:
-  train: {kind: factory, factory: evals.reproduce:world_split,
+  train: {kind: factory, factory: patchwrap.evals.reproduce:world_split,
           kwargs: {preset: kitti, split: train, count: 100, cache_dir: outputs/world/cache}}
-  val: {kind: factory, factory: evals.reproduce:world_split,
+  val: {kind: factory, factory: patchwrap.evals.reproduce:world_split,
         kwargs: {preset: kitti, split: val, count: 4, cache_dir: outputs/world/cache}}
 patches: {method: crop, size: [256, 384], patches_per_image: 4}
 loss: {name: silog}

@@ -1,11 +1,11 @@
 # Street-world reproduction of the seed paper's table 1: the warp model on the wide preset.
 # Same network, data, optimiser and budget for full, crop and warp; only the patch extraction differs.
 #   .venv/bin/patchwrap finetune evals/configs/world_wide_warp.yaml
-model: {factory: evals.reproduce:small_net, adapter: baseline}
+model: {factory: patchwrap.evals.reproduce:small_net, adapter: baseline}
 data:
-  train: {kind: factory, factory: evals.reproduce:world_split,
+  train: {kind: factory, factory: patchwrap.evals.reproduce:world_split,
           kwargs: {preset: wide, split: train, count: 100, cache_dir: outputs/world/cache}}
-  val: {kind: factory, factory: evals.reproduce:world_split,
+  val: {kind: factory, factory: patchwrap.evals.reproduce:world_split,
         kwargs: {preset: wide, split: val, count: 4, cache_dir: outputs/world/cache}}
 patches: {method: warp, size: [256, 384], patches_per_image: 4}
 loss: {name: silog}

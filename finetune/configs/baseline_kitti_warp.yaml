@@ -2,7 +2,7 @@
 # of two of the KITTI frames in ../shared/data, validated on the third. A small CPU run: a few minutes.
 #   .venv/bin/patchwrap finetune finetune/configs/baseline_kitti_warp.yaml
 model:
-  factory: adapters.baseline:BaselineDepthNet   # module:callable that builds the family's model
+  factory: patchwrap.adapters.baseline:BaselineDepthNet   # module:callable that builds the family's model
   kwargs: {encoder: resnet18}
   adapter: baseline                             # a registered adapter (patchwrap adapters)
   # checkpoint: weights/start.safetensors       # a local file, loaded through the adapter
