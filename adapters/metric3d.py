@@ -33,10 +33,10 @@ batch) and on the decoder's device, and binds the decoder's ``create_mesh_grid``
 it builds on the decoder's device. xformers, if installed, is called by the ViT without a device check and
 breaks CPU runs: uninstall it for CPU use (nothing an adapter can change).
 
-Depth rescaling: ``forward`` (what PatchWrapper calls) returns the **canonical-space** depth; the core
-multiplies it by f_in / ``constraints.canonical_focal`` exactly once (``patchwrap.model_input``), so the
-constraints must keep ``canonical_focal``. ``forward_train`` runs without the core, so it rescales itself:
-depth = canonical * K[:, 0, 0] / canonical_focal, with gradients.
+Depth rescaling: ``forward`` and ``forward_train`` both return **canonical-space** depth; the core multiplies
+it by f_in / ``constraints.canonical_focal`` exactly once, at inference (``PatchWrapper``) and in training
+(``patchwrap.finetune.TrainForward``) alike (``patchwrap.model_input``), so the constraints must keep
+``canonical_focal``.
 """
 
 from __future__ import annotations
@@ -255,7 +255,7 @@ class Metric3DAdapter(DepthAdapter):
         """Canonical-space depth (b, h, w) for images (b, 3, h, w) RGB in [0, 1] (plus ``confidence``).
 
         Not metric: PatchWrapper multiplies it by K[:, 0, 0] / constraints.canonical_focal (once). K is
-        not read here. Use ``predict_metric`` for metric depth outside PatchWrapper.
+        not read here.
         """
         self._check_input(images)
         self.prepare_model()
@@ -274,37 +274,20 @@ class Metric3DAdapter(DepthAdapter):
         conf = self._check_output(conf, images, "confidence")
         return {"depth": depth, "confidence": conf.float().clamp(CONFIDENCE_FLOOR, 1.0)}
 
-    def predict_metric(self, images: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-        """Metric z-depth (b, h, w) without PatchWrapper: canonical * K[:, 0, 0] / canonical_focal."""
-        out = self.forward(images, K)
-        canonical = out["depth"] if isinstance(out, dict) else out
-        return canonical * self._scale(K, canonical).view(-1, 1, 1)
-
-    def _scale(self, K: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        K = torch.as_tensor(K)
-        if K.ndim != 3 or K.shape[-2:] != (3, 3) or K.shape[0] != like.shape[0]:
-            raise ValueError(f"K must be ({like.shape[0]}, 3, 3), got {tuple(K.shape)}")
-        f = self.constraints.canonical_focal
-        return K[:, 0, 0].to(device=like.device, dtype=like.dtype) / f
-
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
         """The training call ``model({'input': x})``, with gradients.
 
-        ``depth`` = canonical * K[:, 0, 0] / canonical_focal (metric, rescaled here because the core is not
-        involved in training); ``confidence`` the raw head (what the upstream confidence loss compares with
-        1 - |rel. error|); ``extras``: ``canonical_depth`` (b, h, w), ``scale`` (b,) = f / canonical_focal
-        (canonical targets are metric targets / scale; the official fine-tune loss is L1 on canonical depth
-        over the GRU sequence), ``canonical_focal``, and where the model gives them ``predictions_list`` (v2
-        GRU sequence, canonical, each (b, h, w)), ``confidence_list``, ``normal`` (b, 4, h, w: normal and
-        its concentration, v2).
+        ``depth``: canonical-space depth (b, h, w), turned metric by the core (x f_in / canonical_focal);
+        ``confidence`` the raw head (what the upstream confidence loss compares with 1 - |rel. error|);
+        ``extras``, where the model gives them: ``predictions_list`` (v2 GRU sequence, canonical, each
+        (b, h, w)), ``confidence_list``, ``normal`` (b, 4, h, w: normal and its concentration, v2). K is not
+        read here.
         """
         self._check_input(images)
         self.prepare_model()
         d = _as_output_dict(self.model({"input": self.normalise(images)}))
         canonical = self._check_output(d["prediction"], images, "depth")
-        scale = self._scale(K, canonical)
-        extras: dict[str, Any] = {"canonical_depth": canonical, "scale": scale,
-                                  "canonical_focal": float(self.constraints.canonical_focal)}
+        extras: dict[str, Any] = {}
         if d.get("predictions_list") is not None:
             extras["predictions_list"] = [self._check_output(p, images, "predictions_list item")
                                           for p in d["predictions_list"]]
@@ -314,7 +297,7 @@ class Metric3DAdapter(DepthAdapter):
             extras["normal"] = d["prediction_normal"]
         conf = d.get("confidence")
         conf = None if conf is None else self._check_output(conf, images, "confidence")
-        return TrainOutput(canonical * scale.view(-1, 1, 1), conf, extras)
+        return TrainOutput(canonical, conf, extras)
 
     def extra_repr(self) -> str:
         return f"version={self.version!r}, use_confidence={self.use_confidence}, " + super().extra_repr()

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import torch
+
 from patchwrap.adapters.baseline import BaselineAdapter
 
 from .street_net import DEMO_MODEL, small_net

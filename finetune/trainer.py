@@ -37,18 +37,19 @@ from typing import Any, Optional, Union
 import numpy as np
 import torch
 import torch.distributed as dist
-from patchwrap.adapters.base import DepthAdapter
 from torch import nn
 
+from patchwrap.adapter import DepthAdapter
 from patchwrap.camera import Intrinsics
 from patchwrap.io import atomic_write, write_json
 from patchwrap.layout import plan_layout
-from patchwrap.model_input import InputTransform, plan_model_input
+from patchwrap.model_input import plan_model_input
 from patchwrap.registry import get_adapter, import_object
 
-from .config import ConfigError, DatasetConfig, LossConfig, TrainConfig, load_config
+from .config import ConfigError, DatasetConfig, TrainConfig, load_config
 from .data import PatchDataset
-from .losses import CanonicalL1Loss, NoValidPixelsError, ScaleInvariantLoss, valid_mask
+from .forward import TrainForward, TrainingLoss, build_loss
+from .losses import NoValidPixelsError
 from .schedules import lr_factor
 
 __all__ = ["train", "TrainForward", "build_adapter", "build_dataset", "build_loss", "latest_checkpoint", "TrainingLoss"]
@@ -119,77 +120,6 @@ def build_adapter(cfg: TrainConfig) -> DepthAdapter:
         if not report.ok:
             warnings.warn(str(report), RuntimeWarning, stacklevel=2)
     return adapter
-
-
-class TrainingLoss:
-    """The loss of one batch from the adapter's training output, a metric target and a mask.
-
-    ``kind`` ``silog`` / ``scale_invariant`` / ``depth_anything`` compare metric depth; ``canonical_l1``
-    compares Metric3D's canonical depth (over its GRU sequence when given) with target / scale. Raises
-    ``NoValidPixelsError`` for a batch without a valid pixel.
-    """
-
-    def __init__(self, kind: str, cfg: LossConfig) -> None:
-        self.kind, self.min_depth, self.max_depth = kind, cfg.min_depth, cfg.max_depth
-        if kind == "canonical_l1":
-            self.fn: nn.Module = CanonicalL1Loss(cfg.gamma, min_depth=0.0, max_depth=float("inf"))
-            return
-        alpha, lam, per_image = {"silog": (10.0, 0.85, False), "scale_invariant": (10.0, 0.85, True),
-                                 "depth_anything": (1.0, 0.5, False)}[kind]
-        self.fn = ScaleInvariantLoss(cfg.alpha if cfg.alpha is not None else alpha, cfg.lam if cfg.lam is not None else lam,
-                                     per_image=cfg.per_image if cfg.per_image is not None else per_image,
-                                     min_depth=cfg.min_depth, max_depth=cfg.max_depth)
-
-    def __call__(self, out: dict[str, Any], target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        if self.kind != "canonical_l1":
-            return self.fn(out["depth"], target, mask)
-        if "canonical_depth" not in out:
-            raise ConfigError("loss canonical_l1 needs a canonical-focal adapter (metric3d): its training output "
-                              "has no canonical_depth")
-        m = valid_mask(out["depth"], target, mask, min_depth=self.min_depth, max_depth=self.max_depth)
-        preds = out.get("predictions_list") or out["canonical_depth"]
-        return self.fn(preds, target / out["scale"].view(-1, 1, 1).to(target.dtype), m)
-
-    def __repr__(self) -> str:
-        return f"TrainingLoss({self.kind!r}, {self.fn!r})"
-
-
-def build_loss(cfg: LossConfig, adapter: DepthAdapter) -> TrainingLoss:
-    """The configured loss; ``auto`` is the family's own fine-tuning loss (ADAPTERS.md)."""
-    kind = cfg.name
-    if kind == "auto":
-        kind = {"metric3d": "canonical_l1", "unidepth": "scale_invariant",
-                "depth_anything_v2": "depth_anything"}.get(getattr(adapter, "name", ""), "silog")
-    return TrainingLoss(kind, cfg)
-
-
-class TrainForward(nn.Module):
-    """``forward(patches, K_patch)`` = the adapter's ``forward_train`` on the network input, as a dict.
-
-    ``patches`` (b, 3, h, w) RGB in [0, 1] and ``K_patch`` (b, 3, 3) go through the inference input
-    transform (padding to the stride); every output map of the input's size is cut back to the patch.
-    DDP reduces gradients only for calls of the module it wraps, hence this module.
-    """
-
-    def __init__(self, adapter: DepthAdapter, transform: InputTransform) -> None:
-        super().__init__()
-        self.adapter = adapter
-        self.transform = dataclasses.replace(transform, canonical_focal=None)  # forward_train is metric already
-
-    def _to_patch(self, t: Any, K_in: torch.Tensor) -> Any:
-        tf = self.transform
-        if isinstance(t, torch.Tensor) and t.ndim == 3 and tuple(t.shape[-2:]) == tf.input_size:
-            return tf.output(t, K_in, is_depth=True)
-        if isinstance(t, list):
-            return [self._to_patch(v, K_in) for v in t]
-        return t
-
-    def forward(self, patches: torch.Tensor, K_patch: torch.Tensor) -> dict[str, Any]:
-        x = self.transform.images(patches)
-        K_in = self.transform.intrinsics(K_patch)
-        out = self.adapter.forward_train(x, K_in)
-        result = {"depth": out.depth, "confidence": out.confidence, **out.extras}
-        return {k: self._to_patch(v, K_in) for k, v in result.items() if v is not None}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -374,7 +304,6 @@ def _set_train_mode(module: TrainForward, freeze_norm: bool, freeze_encoder: boo
 
 def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, device: torch.device) -> dict[str, float]:
     from patchwrap.evals.metrics import aggregate, depth_metrics
-
     from patchwrap.wrapper import PatchWrapper
 
     v = cfg.validation

@@ -65,16 +65,30 @@ class InputTransform:
             x = out
         return x
 
-    def output(self, y: torch.Tensor, K_in: torch.Tensor, *, is_depth: bool) -> torch.Tensor:
-        """Network output (b, H_in, W_in) -> patch map (b, h, w); depth rescaled if canonical."""
+    def to_patch(self, y: torch.Tensor, *, is_depth: bool) -> torch.Tensor:
+        """A network output map (b, H_in, W_in) cut and resized back to the patch (b, h, w), values unchanged.
+
+        Depth is resized bilinearly, other maps (confidence, masks) with ``nearest-exact``.
+        """
         top, left = self.pad
         y = y[:, top : top + self.resized[0], left : left + self.resized[1]]
         if self.resized != self.patch_size:
             mode = "bilinear" if is_depth else "nearest-exact"
             kw = {"align_corners": False} if mode == "bilinear" else {}
             y = F.interpolate(y.unsqueeze(1), size=self.patch_size, mode=mode, **kw)[:, 0]
+        return y
+
+    def depth_scale(self, K_in: torch.Tensor) -> torch.Tensor:
+        """(b,) factors from the network's depth to metric depth: f_in / canonical_focal, or 1."""
+        if self.canonical_focal is None:
+            return torch.ones(K_in.shape[0], dtype=torch.float32, device=K_in.device)
+        return K_in[:, 0, 0].float() / self.canonical_focal
+
+    def output(self, y: torch.Tensor, K_in: torch.Tensor, *, is_depth: bool) -> torch.Tensor:
+        """Network output (b, H_in, W_in) -> patch map (b, h, w); depth rescaled once if canonical."""
+        y = self.to_patch(y, is_depth=is_depth)
         if is_depth and self.canonical_focal is not None:
-            y = y * (K_in[:, 0, 0].to(y.dtype) / self.canonical_focal).view(-1, 1, 1)
+            y = y * self.depth_scale(K_in).to(device=y.device, dtype=y.dtype).view(-1, 1, 1)
         return y
 
 

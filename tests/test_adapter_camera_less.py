@@ -24,12 +24,12 @@ import timm
 import torch
 import torch.nn.functional as F
 from conftest import require_data
-from patchwrap.adapters.depth_anything_v2 import DepthAnythingV2Adapter
-from patchwrap.adapters.dpt import DPTAdapter
-from patchwrap.adapters.newcrfs import NeWCRFsAdapter
 from torch import nn
 
 from patchwrap import InputConstraints, PatchWrapper
+from patchwrap.adapters.depth_anything_v2 import DepthAnythingV2Adapter
+from patchwrap.adapters.dpt import DPTAdapter
+from patchwrap.adapters.newcrfs import NeWCRFsAdapter
 from patchwrap.model_input import plan_model_input
 from patchwrap.registry import get_adapter
 

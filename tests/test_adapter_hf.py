@@ -24,7 +24,6 @@ import torch.nn.functional as F
 pytest.importorskip("transformers", reason="transformers is not installed (pip install 'patchwrap[hf]'): "
                                            "the hf adapter cannot be exercised on the real classes")
 
-from patchwrap.adapters.hf import HFDepthAdapter  # noqa: E402
 from transformers import (  # noqa: E402
     BeitConfig,
     DepthAnythingConfig,
@@ -39,6 +38,7 @@ from transformers import (  # noqa: E402
 )
 
 from patchwrap import PatchWrapper  # noqa: E402
+from patchwrap.adapters.hf import HFDepthAdapter  # noqa: E402
 from patchwrap.registry import get_adapter  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -23,10 +23,11 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from patchwrap.adapters.metric3d import Metric3DAdapter
 from torch import nn
 
 from patchwrap import InputConstraints, PatchWrapper
+from patchwrap.adapters.metric3d import Metric3DAdapter
+from patchwrap.finetune import TrainForward
 from patchwrap.model_input import plan_model_input
 from patchwrap.registry import get_adapter
 
@@ -353,14 +354,11 @@ def test_depth_is_rescaled_once_and_follows_the_focal():
     register_cpu_bins(model)
     canonical = model.inference({"input": (x - torch.tensor(MEAN).view(1, 3, 1, 1)) / torch.tensor(STD).view(1, 3, 1, 1)})[0]
     wrapper = PatchWrapper.from_adapter("metric3d", model, method="full")
-    adapter = wrapper.model
     for f in (1000.0, 1500.0, 600.0):
         K = np.array([[f, 0.0, 167.5], [0.0, f, 83.5], [0.0, 0.0, 1.0]])
         pred = wrapper.predict(image, K)
         assert pred.valid.all()
         torch.testing.assert_close(torch.from_numpy(pred.depth), canonical[0, 0] * (f / 1000.0), rtol=2e-5, atol=1e-5)
-        metric = adapter.predict_metric(x / 255.0, torch.as_tensor(K, dtype=torch.float32)[None])
-        torch.testing.assert_close(metric[0], canonical[0, 0] * (f / 1000.0), rtol=2e-5, atol=1e-5)
 
 
 def test_confidence_is_handed_to_the_merge_floored():
@@ -433,21 +431,24 @@ def test_kitti_default_layout_fits_the_constraints(version):
 
 
 def test_forward_train_is_metric_with_gradients_and_gives_the_gru_sequence():
+    """The adapter returns canonical depth; the trainer's forward (the core's input transform) rescales it once."""
     model = StandInMetric3D().train()
     adapter = Metric3DAdapter(model)
     x = torch.rand(2, 3, 56, 84)
     K = torch.tensor([[[700.0, 0, 41.5], [0, 700.0, 27.5], [0, 0, 1]], [[1200.0, 0, 41.5], [0, 1200.0, 27.5], [0, 0, 1]]])
-    out = adapter.forward_train(x, K)
-    ex = out.extras
+    raw = adapter.forward_train(x, K)
+    assert "scale" not in raw.extras and "canonical_depth" not in raw.extras
+    ex = TrainForward(adapter, plan_model_input((56, 84), adapter.constraints))(x, K)
     torch.testing.assert_close(ex["scale"], torch.tensor([0.7, 1.2]))
-    torch.testing.assert_close(out.depth, ex["canonical_depth"] * torch.tensor([0.7, 1.2]).view(2, 1, 1))
+    torch.testing.assert_close(ex["canonical_depth"], raw.depth)
+    torch.testing.assert_close(ex["depth"], raw.depth * torch.tensor([0.7, 1.2]).view(2, 1, 1))
     assert len(ex["predictions_list"]) == TinyRAFTDecoder.iters + 1  # the initial prediction first, as upstream
     assert torch.equal(ex["predictions_list"][-1], ex["canonical_depth"])
     assert all(p.shape == (2, 56, 84) for p in ex["predictions_list"])
-    assert out.confidence.shape == (2, 56, 84) and ex["normal"].shape == (2, 4, 56, 84)
+    assert ex["confidence"].shape == (2, 56, 84) and ex["normal"].shape == (2, 4, 56, 84)
     # the same forward without grad gives the canonical map the inference path gives
     with torch.no_grad():
-        torch.testing.assert_close(adapter.forward_train(x, K).extras["canonical_depth"],
+        torch.testing.assert_close(adapter.forward_train(x, K).depth,
                                    model.eval().inference({"input": adapter.normalise(x)})[0][:, 0])
     model.train()
     out = adapter.forward_train(x, K)

@@ -22,13 +22,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import patchwrap.adapters.unidepth as ud
 import pytest
 import torch
 import torch.nn.functional as F
-from patchwrap.adapters.unidepth import IMAGENET_MEAN, IMAGENET_STD, UniDepthAdapter
 
+import patchwrap.adapters.unidepth as ud
 from patchwrap import PatchWrapper
+from patchwrap.adapters.unidepth import IMAGENET_MEAN, IMAGENET_STD, UniDepthAdapter
 from patchwrap.layout import plan_layout
 from patchwrap.model_input import plan_model_input
 from patchwrap.registry import get_adapter

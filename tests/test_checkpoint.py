@@ -6,9 +6,10 @@ import argparse
 
 import pytest
 import torch
+from safetensors.torch import save_file
+
 from patchwrap.adapters import CallableAdapter
 from patchwrap.adapters.checkpoint import load_into, read_state_dict
-from safetensors.torch import save_file
 
 
 def net() -> torch.nn.Module:

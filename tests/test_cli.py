@@ -110,8 +110,9 @@ def test_load_factory_calls_the_factory():
 def test_eval_takes_one_checkpoint_per_method_and_its_training_focal(tmp_path, capsys):
     import torch
     from conftest import require_data
-    from patchwrap.adapters.baseline import BaselineDepthNet
     from safetensors.torch import save_model
+
+    from patchwrap.adapters.baseline import BaselineDepthNet
 
     data = require_data("kitti_raw")
     files = {}

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 from conftest import SHARED_DATA, require_data
+
 from patchwrap.evals.datasets import NYU_K, Cityscapes, KITTIEigen, ManifestDataset, NYUv2
 
 RGB = (np.arange(4 * 6 * 3) % 256).astype(np.uint8).reshape(4, 6, 3)

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+
 from patchwrap.evals.demo import DEMO_MODEL, DEMO_PATCH_SIZE, DEMO_PRESET, load_demo_model
 from patchwrap.evals.metrics import depth_metrics
 from patchwrap.evals.world import TEST_SEEDS, TRAIN_SEEDS, render_frame

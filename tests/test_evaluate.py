@@ -6,10 +6,10 @@ import json
 
 import cv2
 import numpy as np
-from patchwrap.evals.evaluate import evaluate
 
 from patchwrap import PatchWrapper
 from patchwrap.cli import main
+from patchwrap.evals.evaluate import evaluate
 from patchwrap.synthetic import DistanceOracle, demo_camera, render_scene
 
 SIZE = (120, 360)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 from conftest import require_data
-from patchwrap.evals.datasets import ManifestDataset
-from patchwrap.finetune.data import PatchDataset
 
 from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, make_patch, plan_layout
+from patchwrap.evals.datasets import ManifestDataset
+from patchwrap.finetune.data import PatchDataset
 from patchwrap.geometry import fraction_outside
 
 

@@ -12,11 +12,11 @@ import json
 import pytest
 import torch
 from conftest import SHARED_DATA, require_data
-from patchwrap.finetune import train
 from safetensors.torch import load_file
 from test_adapter_unidepth import FakeCamera
 from torch import nn
 
+from patchwrap.finetune import train
 from patchwrap.registry import get_adapter, import_object
 
 

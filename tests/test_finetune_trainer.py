@@ -15,13 +15,14 @@ import numpy as np
 import pytest
 import torch
 from conftest import SHARED_DATA, require_data
+from safetensors.torch import load_file
+
 from patchwrap.adapters.baseline import BaselineAdapter, BaselineDepthNet
 from patchwrap.evals.datasets import ManifestDataset
 from patchwrap.evals.metrics import depth_metrics
 from patchwrap.finetune import ConfigError, latest_checkpoint, load_config, train
 from patchwrap.finetune.config import ScheduleConfig
 from patchwrap.finetune.schedules import lr_factor
-from safetensors.torch import load_file
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI = str(SHARED_DATA / "kitti_raw")

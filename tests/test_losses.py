@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+
 from patchwrap.finetune.losses import CanonicalL1Loss, NoValidPixelsError, ScaleInvariantLoss, SILogLoss
 
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+
 from patchwrap.evals.metrics import METRIC_KEYS, aggregate, crop_mask, depth_metrics, region_masks
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from patchwrap.evals.reproduce import bundle, small_net, table_markdown, world_split
 from safetensors.torch import load_file, save_model
+
+from patchwrap.evals.reproduce import bundle, small_net, table_markdown, world_split
 
 
 def test_world_splits_are_disjoint_and_sized():

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+
 from patchwrap.evals import world
 from patchwrap.evals.datasets import ManifestDataset
 
