@@ -24,15 +24,19 @@ processor sources and running each class built from a tiny config with random we
   2 x the BEiT patch (32), output 1:1 (its processor's reflect padding of the input is not done:
   the core pads, this adapter never does). Depth Pro: a fixed square input of
   ``patch_size / min(scaled_images_ratios)`` (1536); an output of another size is interpolated to the
-  input's (bilinear, its processor's ``resample``, as its post-processing does). The interpolations
-  above are on the network output only and cover the same field of view, so no focal changes; for
+  input's (bilinear, its processor's ``resample``, as its post-processing does). These
+  interpolations are declared as ``constraints.output_resize`` and done by the core, on the network
+  output only, before any conversion (they cover the same field of view, so no focal changes); for
   any other family an output that is not the input's size is an error.
 - Output. DPT's head gives inverse depth (ReLU); ``output="inverse"`` (DPT's default) converts
   ``depth = 1 / max(scale x + shift, 1e-8)`` with DPT KITTI's scale 0.00006016 and shift 0.00579 (at
   most 172.7 m), as the official KITTI model does; ``output="metric"`` takes ``predicted_depth`` as
   metres (Depth Anything metric, ZoeDepth). Depth Pro predicts canonical inverse depth; its metric
   depth is ``1 / clamp(x W / f, 1e-4, 1e4)`` with f the patch focal K'[0, 0] (``camera_input``), or
-  the focal of its predicted field of view with ``use_predicted_fov=True``.
+  the focal of its predicted field of view with ``use_predicted_fov=True``. The adapter returns
+  ``predicted_depth`` as it is; the conversions are declared in its constraints (``output="inverse"``
+  with ``inverse_scale``/``inverse_shift``; Depth Pro: inverse scale W, ``canonical_focal=1`` so the
+  core multiplies by f_in, ``depth_clamp=(1e-4, 1e4)``) and done by the core.
 - Render focal (camera-less models: their metric scale belongs to the training camera).
   ``render_focal="auto"``: DPT 721.5 (KITTI); Depth Anything metric 1001.5 when ``max_depth >= 50``
   (outdoor, VKITTI2 at short side 518) and 598 when ``max_depth <= 20`` (indoor, Hypersim);
@@ -54,7 +58,6 @@ from pathlib import Path
 from typing import Any, Literal, Optional, Union
 
 import torch
-import torch.nn.functional as F
 
 from patchwrap.adapter import model_device, model_dtype
 from patchwrap.checkpoint import looks_like_hub_name
@@ -241,10 +244,23 @@ class HFDepthAdapter(DepthAdapter):
         side = round(_side(c.patch_size) / min(float(r) for r in c.scaled_images_ratios))
         return {"stride": 1, "input_size": (side, side)}
 
+    def _output_conversion(self) -> dict[str, Any]:
+        """How the core turns ``predicted_depth`` into metres (``InputConstraints``' output fields)."""
+        resize = {"output_resize": self._output_resize} if self._output_resize else {}
+        if self.model_type == "depth_pro":
+            # metres = 1 / clamp(x W / f, 1e-4, 1e4) (its post-processing): inverse with scale W, canonical focal 1
+            side = self._geometry()["input_size"][1]
+            canonical = {} if self.use_predicted_fov else {"canonical_focal": 1.0}
+            return {**resize, "output": "inverse", "inverse_scale": float(side), "depth_clamp": (1e-4, 1e4), **canonical}
+        if self.output == "inverse":
+            return {**resize, "output": "inverse", "inverse_scale": self.scale, "inverse_shift": self.shift}
+        return resize
+
     def default_constraints(self) -> InputConstraints:
         pad = tuple(min(max(m, 0.0), 1.0) for m in self.mean)  # the mean colour: zero after normalisation
         return InputConstraints(render_focal=self._render_focal, pad_value=pad,
-                                camera_input=self.model_type == "depth_pro", **self._geometry())
+                                camera_input=self.model_type == "depth_pro",
+                                **self._geometry(), **self._output_conversion())
 
     def _encoder_prefixes(self) -> tuple[str, ...]:
         if self.model_type == "dpt":
@@ -265,45 +281,37 @@ class HFDepthAdapter(DepthAdapter):
         std = torch.tensor(self.std, dtype=torch.float32, device=device).view(1, 3, 1, 1)
         return ((x - mean) / std).to(dtype)
 
-    def _fit(self, y: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        if tuple(y.shape[-2:]) == size:
-            return y
-        if self._output_resize is None:
-            raise ValueError(f"{type(self.model).__name__} returned depth of {tuple(y.shape[-2:])} for an input of "
-                             f"{size}: input sides must be multiples of {self.constraints.stride}")
-        return F.interpolate(y.unsqueeze(1), size=size, mode=self._output_resize, align_corners=False)[:, 0]
-
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
+        """``predicted_depth`` (b, h', w') as the network gives it, with gradients; the core fits it to the
+        input size and converts it to metres as ``constraints`` say (inverse, canonical focal, clamp).
+
+        Depth Pro with ``use_predicted_fov``: divided by the focal of its predicted field of view (a
+        per-image factor of the network's own, so the core's inverse gives f_pred / (W x)).
+        """
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (b, 3, h, w), got {tuple(images.shape)}")
-        size = (int(images.shape[2]), int(images.shape[3]))
+        c = self.constraints
+        h, w = images.shape[-2:]
+        if c.input_size is None and (h % c.stride or w % c.stride):
+            raise ValueError(f"{type(self.model).__name__}: input sides must be multiples of {c.stride}, got {h}x{w} "
+                             "(PatchWrapper plans such sizes from the adapter's constraints)")
         out = self.model(pixel_values=self.normalise(images), return_dict=True)
         raw = out.predicted_depth
         if raw.ndim == 4 and raw.shape[1] == 1:
             raw = raw[:, 0]
-        raw = self._fit(raw.float(), size)
+        raw = raw.float()
         extras: dict[str, Any] = {"raw": raw, "output": self.output}
-        if self.model_type == "depth_pro":
-            focal = self._depth_pro_focal(out, K, size, raw)
-            depth = 1.0 / torch.clamp(raw * (size[1] / focal).view(-1, 1, 1), min=1e-4, max=1e4)
+        depth = raw
+        if self.model_type == "depth_pro" and self.use_predicted_fov:
+            fov = out.field_of_view.float().reshape(-1)
+            focal = 0.5 * images.shape[-1] / torch.tan(0.5 * torch.deg2rad(fov))
+            depth = raw / focal.view(-1, 1, 1)
             extras["focal"] = focal
-            if getattr(out, "field_of_view", None) is not None:
-                extras["field_of_view"] = out.field_of_view
-        elif self.output == "inverse":
-            depth = 1.0 / torch.clamp(self.scale * raw + self.shift, min=1e-8)
-        else:
-            depth = raw
+        if getattr(out, "field_of_view", None) is not None:
+            extras["field_of_view"] = out.field_of_view
         if getattr(out, "domain_logits", None) is not None:
             extras["domain_logits"] = out.domain_logits
         return TrainOutput(depth.to(images.device), None, extras)
-
-    def _depth_pro_focal(self, out: Any, K: torch.Tensor, size: tuple[int, int], raw: torch.Tensor) -> torch.Tensor:
-        if self.use_predicted_fov:
-            fov = out.field_of_view.float().reshape(-1)
-            return 0.5 * size[1] / torch.tan(0.5 * torch.deg2rad(fov))
-        if K is None:
-            raise ValueError("Depth Pro needs the patch K (or use_predicted_fov=True)")
-        return K[:, 0, 0].to(device=raw.device, dtype=torch.float32)
 
     # ---- loading ----------------------------------------------------------------------------
     @classmethod

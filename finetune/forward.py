@@ -98,6 +98,6 @@ class TrainForward(nn.Module):
         if out.confidence is not None:
             result["confidence"] = tf.to_patch(out.confidence, is_depth=False)
         if tf.canonical_focal is not None:
-            result["canonical_depth"] = tf.to_patch(out.depth, is_depth=True)
+            result["canonical_depth"] = tf.to_patch(tf.network_depth(out.depth), is_depth=True)
             result["scale"] = tf.depth_scale(K_in)
         return result

@@ -61,9 +61,11 @@ def as_patch_model(model: Callable) -> PatchModel:
 class TrainOutput:
     """What ``forward_train`` returns, with gradients, for a network input of (b, 3, H_in, W_in).
 
-    ``depth`` (b, H_in, W_in): the network's depth as ``forward`` returns it: metric z-depth of the
-    input camera, or canonical-space depth for a family with ``constraints.canonical_focal`` (the
-    core rescales it, as at inference). ``confidence`` (b, H_in, W_in) where the family gives one;
+    ``depth`` (b, H_in, W_in): the network's depth output as ``forward`` returns it, in the form its
+    ``constraints`` describe: metric z-depth of the input camera, canonical-space depth
+    (``canonical_focal``), inverse depth (``output="inverse"``), or of another size covering the same
+    view (``output_resize``); the core turns it into metric depth, as at inference.
+    ``confidence`` (b, H_in, W_in) where the family gives one;
     ``extras``: what the family's own loss needs (a GRU sequence of canonical predictions, normals, ...).
     """
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -22,6 +22,16 @@ class InputConstraints(BaseModel):
     - ``input_size``: a fixed (h, w) the network needs (inputs are resized keeping aspect and padded).
     - ``pad_value``: RGB in [0, 1] written where an input must be padded.
     - ``camera_input``: whether the network uses the patch K.
+
+    How the network's output becomes metric z-depth, in this order (``patchwrap.model_input``; the
+    adapters never resize or rescale depth themselves):
+
+    - ``output_resize``: the output may have another size than the input while covering the same view
+      (DPT on a 14-pixel ViT gives 16/14 of it, Depth Pro twice); it is interpolated to the input size
+      with this mode, the family's own post-processing. None: any other size is an error.
+    - ``output``: ``"depth"``, or ``"inverse"``: depth = 1 / max(inverse_scale x + inverse_shift, 1e-8).
+    - ``canonical_focal``: then rescaled by f_in / canonical_focal (above).
+    - ``depth_clamp``: (min, max) metric depth the family clamps its result to, or None.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -34,6 +44,11 @@ class InputConstraints(BaseModel):
     input_size: Optional[tuple[int, int]] = None
     pad_value: tuple[float, float, float] = (0.0, 0.0, 0.0)
     camera_input: bool = False
+    output_resize: Optional[Literal["bilinear", "bicubic"]] = None
+    output: Literal["depth", "inverse"] = "depth"
+    inverse_scale: float = Field(1.0, gt=0, allow_inf_nan=False)
+    inverse_shift: float = Field(0.0, ge=0, allow_inf_nan=False)
+    depth_clamp: Optional[tuple[float, float]] = None
 
     @field_validator("aspect_range")
     @classmethod
@@ -47,6 +62,13 @@ class InputConstraints(BaseModel):
     def _check_pixels(cls, v: Optional[tuple[int, int]]) -> Optional[tuple[int, int]]:
         if v is not None and not (0 < v[0] <= v[1]):
             raise ValueError(f"pixel_range must be (min, max) pixel counts with 0 < min <= max, got {v}")
+        return v
+
+    @field_validator("depth_clamp")
+    @classmethod
+    def _check_clamp(cls, v: Optional[tuple[float, float]]) -> Optional[tuple[float, float]]:
+        if v is not None and not (0 < v[0] < v[1] < float("inf")):
+            raise ValueError(f"depth_clamp must be (min, max) metres with 0 < min < max < inf, got {v}")
         return v
 
     @field_validator("input_size")

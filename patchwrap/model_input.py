@@ -2,8 +2,10 @@
 
 The only place in patchwrap that resizes, pads and rescales depth. Convention: resizing by
 (sx, sy) = (w'/w, h'/h) moves K as fx' = sx fx, cx' = sx (cx + 0.5) - 0.5; padding by (top, left)
-shifts c by (left, top); a canonical-focal model's depth is multiplied by f_effective / canonical_focal
-once, f_effective being the x focal of the input the network saw.
+shifts c by (left, top). On the way out the network's output is interpolated to the input size where
+the family's output has another size (``output_resize``), inverted for an inverse-depth output, cut
+and resized back to the patch, multiplied by f_effective / canonical_focal once for a canonical-focal
+model (f_effective: the x focal of the input the network saw), and clamped to ``depth_clamp``.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ class InputTransform:
     pad: tuple[int, int]
     pad_value: tuple[float, float, float]
     canonical_focal: float | None
+    output_resize: str | None = None
+    inverse: tuple[float, float] | None = None
+    depth_clamp: tuple[float, float] | None = None
 
     @property
     def scale(self) -> tuple[float, float]:
@@ -65,17 +70,34 @@ class InputTransform:
             x = out
         return x
 
+    def fit_output(self, y: torch.Tensor) -> torch.Tensor:
+        """A network output (b, h', w') at the input size (b, H_in, W_in): interpolated with ``output_resize``
+        when the family's output has another size (same field of view), else unchanged."""
+        if self.output_resize is not None and tuple(y.shape[-2:]) != self.input_size:
+            y = F.interpolate(y.unsqueeze(1), size=self.input_size, mode=self.output_resize, align_corners=False)[:, 0]
+        return y
+
     def to_patch(self, y: torch.Tensor, *, is_depth: bool) -> torch.Tensor:
         """A network output map (b, H_in, W_in) cut and resized back to the patch (b, h, w), values unchanged.
 
         Depth is resized bilinearly, other maps (confidence, masks) with ``nearest-exact``.
         """
+        y = self.fit_output(y)
         top, left = self.pad
         y = y[:, top : top + self.resized[0], left : left + self.resized[1]]
         if self.resized != self.patch_size:
             mode = "bilinear" if is_depth else "nearest-exact"
             kw = {"align_corners": False} if mode == "bilinear" else {}
             y = F.interpolate(y.unsqueeze(1), size=self.patch_size, mode=mode, **kw)[:, 0]
+        return y
+
+    def network_depth(self, y: torch.Tensor) -> torch.Tensor:
+        """The network's depth output (b, h', w') as depth at the input size: fitted, inverted if inverse
+        (canonical-space for a canonical-focal model)."""
+        y = self.fit_output(y)
+        if self.inverse is not None:
+            scale, shift = self.inverse
+            y = 1.0 / torch.clamp(scale * y + shift, min=1e-8)
         return y
 
     def depth_scale(self, K_in: torch.Tensor) -> torch.Tensor:
@@ -85,10 +107,15 @@ class InputTransform:
         return K_in[:, 0, 0].float() / self.canonical_focal
 
     def output(self, y: torch.Tensor, K_in: torch.Tensor, *, is_depth: bool) -> torch.Tensor:
-        """Network output (b, H_in, W_in) -> patch map (b, h, w); depth rescaled once if canonical."""
-        y = self.to_patch(y, is_depth=is_depth)
-        if is_depth and self.canonical_focal is not None:
+        """Network output (b, h', w') -> patch map (b, h, w); depth also inverted, rescaled and clamped as
+        the constraints say (each once)."""
+        if not is_depth:
+            return self.to_patch(y, is_depth=False)
+        y = self.to_patch(self.network_depth(y), is_depth=True)
+        if self.canonical_focal is not None:
             y = y * self.depth_scale(K_in).to(device=y.device, dtype=y.dtype).view(-1, 1, 1)
+        if self.depth_clamp is not None:
+            y = torch.clamp(y, *self.depth_clamp)
         return y
 
 
@@ -121,4 +148,6 @@ def plan_model_input(patch_size: tuple[int, int], constraints: InputConstraints,
         H_in = math.ceil(H_in / c.stride) * c.stride
         W_in = math.ceil(W_in / c.stride) * c.stride
     pad = ((H_in - hr) // 2, (W_in - wr) // 2)
-    return InputTransform((h, w), (hr, wr), (H_in, W_in), pad, c.pad_value, c.canonical_focal)
+    inverse = (c.inverse_scale, c.inverse_shift) if c.output == "inverse" else None
+    return InputTransform((h, w), (hr, wr), (H_in, W_in), pad, c.pad_value, c.canonical_focal,
+                          output_resize=c.output_resize, inverse=inverse, depth_clamp=c.depth_clamp)

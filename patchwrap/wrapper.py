@@ -8,6 +8,7 @@ within a tolerance; ``patchwrap.cache``) and converts inputs and outputs (numpy 
 from __future__ import annotations
 
 import inspect
+import threading
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -67,7 +68,10 @@ class DepthPrediction:
     layout: Union[PatchLayout, list[PatchLayout]]
 
 
-def _split_output(out: Any, b: int, size: tuple[int, int]) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+def _split_output(out: Any, b: int, size: tuple[int, int],
+                  any_size: bool = False) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """The model's depth and confidence as (b, h, w) float32 maps; ``any_size``: the constraints let the
+    output have another size than the input (``output_resize``)."""
     conf = None
     if isinstance(out, dict):
         if "depth" not in out:
@@ -80,6 +84,8 @@ def _split_output(out: Any, b: int, size: tuple[int, int]) -> tuple[torch.Tensor
     def shaped(t: torch.Tensor, what: str) -> torch.Tensor:
         if t.ndim == 4 and t.shape[1] == 1:
             t = t[:, 0]
+        if t.ndim == 3 and t.shape[0] == b and any_size:
+            return t.float()
         if tuple(t.shape) != (b, *size):
             raise ValueError(f"model {what} must be ({b}, {size[0]}, {size[1]}) or ({b}, 1, {size[0]}, {size[1]}) "
                              f"for an input of ({b}, 3, {size[0]}, {size[1]}), got {tuple(t.shape)}")
@@ -128,7 +134,7 @@ def predict_patches(
             K_in = tf.intrinsics(K_patch[sl])
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
                 out = model(x, K_in)
-            d, c = _split_output(out, x.shape[0], tf.input_size)
+            d, c = _split_output(out, x.shape[0], tf.input_size, any_size=tf.output_resize is not None)
             d = tf.output(d, K_in, is_depth=True)
             bad = valid[sl] & ~(torch.isfinite(d) & (d > 0))
             if bool(bad.any()):
@@ -204,6 +210,9 @@ class PatchWrapper:
         self.device = torch.device(device) if device is not None else model_device(model)
         self._call = as_patch_model(model)
         self._layouts: ToleranceCache[PatchLayout] = ToleranceCache(self._CACHE_SIZE)
+        self._mode_lock = threading.Lock()
+        self._active = 0
+        self._restore_training = False
 
     @property
     def constraints(self) -> InputConstraints:
@@ -275,19 +284,30 @@ class PatchWrapper:
         H_img, W_img = batch.shape[-2:]
         constraints = self.constraints
         layouts = [self._layout((H_img, W_img), k, constraints) for k in Ks]
-        was_training = isinstance(self.model, torch.nn.Module) and self.model.training
-        if was_training:
-            self.model.eval()
+        self._enter_eval()
         try:
             with torch.no_grad():
                 merged = predict_patches(self._call, batch, layouts, constraints=constraints,
                                          settings=self.settings, device=self.device)
         finally:
-            if was_training:
-                self.model.train()
+            self._leave_eval()
         return self._package(merged, layouts, image, was_numpy, batched)
 
     __call__ = predict
+
+    def _enter_eval(self) -> None:
+        """Eval mode for the first of any concurrent predictions; a training model is restored by the last."""
+        with self._mode_lock:
+            if self._active == 0:
+                self._restore_training = self.model.training
+                self.model.eval()
+            self._active += 1
+
+    def _leave_eval(self) -> None:
+        with self._mode_lock:
+            self._active -= 1
+            if self._active == 0 and self._restore_training:
+                self.model.train()
 
     @staticmethod
     def _package(merged: list[MergedDepth], layouts: list[PatchLayout], image: Any, was_numpy: bool,

@@ -39,6 +39,7 @@ from transformers import (  # noqa: E402
 
 from patchwrap import PatchWrapper  # noqa: E402
 from patchwrap.adapters.hf import HFDepthAdapter  # noqa: E402
+from patchwrap.model_input import plan_model_input  # noqa: E402
 from patchwrap.registry import get_adapter  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,6 +126,13 @@ def dpt():
 @pytest.fixture(scope="module")
 def da():
     return make_depth_anything()
+
+
+def metric_depth(adapter: HFDepthAdapter, x: torch.Tensor, K=None) -> torch.Tensor:
+    """What the core makes of the adapter's output for an unresized input: fitted, converted, rescaled."""
+    K = torch.eye(3).expand(x.shape[0], 3, 3) if K is None else torch.as_tensor(K, dtype=torch.float32)
+    tf = plan_model_input(tuple(x.shape[-2:]), adapter.constraints)
+    return tf.output(adapter(x, K), K, is_depth=True)
 
 
 def _image(size, seed=0, batch=None):
@@ -298,9 +306,10 @@ def test_inverse_and_metric_output(dpt, da):
     K = torch.tensor(K_of(721.5, (64, 64)), dtype=torch.float32).expand(2, 3, 3)
     with torch.no_grad():
         raw = dpt(pixel_values=(x - HALF) / HALF).predicted_depth
-        default = HFDepthAdapter(dpt)(x, K)
-        custom = HFDepthAdapter(dpt, output="inverse", scale=1e-3, shift=0.01)(x, K)
-        metric = HFDepthAdapter(dpt, output="metric")(x, K)
+        assert torch.equal(HFDepthAdapter(dpt)(x, K), raw[:, 0] if raw.ndim == 4 else raw)  # converted by the core
+        default = metric_depth(HFDepthAdapter(dpt), x, K)
+        custom = metric_depth(HFDepthAdapter(dpt, output="inverse", scale=1e-3, shift=0.01), x, K)
+        metric = metric_depth(HFDepthAdapter(dpt, output="metric"), x, K)
     torch.testing.assert_close(default, 1.0 / (KITTI_SCALE * raw + KITTI_SHIFT), rtol=1e-6, atol=1e-4)
     torch.testing.assert_close(custom, 1.0 / (1e-3 * raw + 0.01), rtol=1e-6, atol=1e-4)
     torch.testing.assert_close(metric, raw)
@@ -308,7 +317,7 @@ def test_inverse_and_metric_output(dpt, da):
     y = _image((56, 56), seed=2, batch=2)
     with torch.no_grad():
         raw = da(pixel_values=(y - IMAGENET_MEAN) / IMAGENET_STD).predicted_depth
-        inv = HFDepthAdapter(da, output="inverse", scale=0.5, shift=0.1)(y, K)
+        inv = metric_depth(HFDepthAdapter(da, output="inverse", scale=0.5, shift=0.1), y, K)
     torch.testing.assert_close(inv, 1.0 / (0.5 * raw + 0.1), rtol=1e-6, atol=1e-6)
     for bad in ({"scale": 0.0}, {"scale": -1.0}, {"shift": -0.1}, {"scale": float("nan")}):
         with pytest.raises(ValueError, match="scale"):
@@ -332,7 +341,8 @@ def test_dpt_backbone_output_is_interpolated_as_its_post_processing_does():
         assert tuple(out.predicted_depth.shape[-2:]) == (64, 96)  # 16/14 of the input
         post = DPTImageProcessor().post_process_depth_estimation(out, target_sizes=[(56, 84)] * 2)
         ref = torch.stack([r["predicted_depth"] for r in post])
-        got = HFDepthAdapter(model)(x, None)
+        assert HFDepthAdapter(model)(x, None).shape == (2, 64, 96)  # the adapter leaves the output as it is
+        got = metric_depth(HFDepthAdapter(model), x)
     assert got.shape == (2, 56, 84)
     torch.testing.assert_close(got, 1.0 / torch.clamp(KITTI_SCALE * ref + KITTI_SHIFT, min=1e-8), rtol=1e-5, atol=1e-4)
 
@@ -475,7 +485,7 @@ def test_depth_pro_conversion_matches_its_post_processing():
         assert tuple(out.predicted_depth.shape[-2:]) == (256, 256)
         post = DepthProImageProcessor().post_process_depth_estimation(out, target_sizes=[(128, 128)] * 2)
         ref = torch.stack([r["predicted_depth"] for r in post])
-        got = ad(x, None)
+        got = metric_depth(ad, x)
     assert float(ref.std()) > 0.01 * float(ref.mean())
     torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
     # with the patch camera's focal instead of the predicted one: depth = f / (W x)
@@ -483,7 +493,7 @@ def test_depth_pro_conversion_matches_its_post_processing():
     K[1, 0, 0] = 150.0
     with torch.no_grad():
         raw = F.interpolate(out.predicted_depth[:, None], size=(128, 128), mode="bilinear", align_corners=False)[:, 0]
-        with_K = HFDepthAdapter(model)(x, K)
+        with_K = metric_depth(HFDepthAdapter(model), x, K)
     expected = 1.0 / torch.clamp(raw * 128 / K[:, 0, 0].view(-1, 1, 1), 1e-4, 1e4)
     torch.testing.assert_close(with_K, expected, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="inverse"):
