@@ -178,6 +178,7 @@ def test_the_wheel_installs_one_top_level_name(wheel):
                    "patchwrap/evals/demo_model/RECIPE.md", "patchwrap/finetune/configs/baseline_kitti_warp.yaml",
                    "patchwrap/evals/configs/world_wide_warp.yaml", "patchwrap/py.typed"):
         assert needed in names
+    assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names)
 
 
 def test_the_installed_wheel_imports_and_runs_the_demo_outside_the_checkout(wheel, tmp_path):
