@@ -4,11 +4,13 @@
 Formats (DESIGN.md): KITTI annotated depth PNG uint16 / 256; NYU (BTS layout) PNG / 1000; Cityscapes
 depth = baseline fx / d with d = (p - 1) / 256 for p > 1; ``manifest.json`` lists image, depth,
 depth_scale and K per sample. A missing or unreadable file raises an error naming the path; a KITTI
-image without annotated depth is skipped and counted (``skipped``), never scored as zeros.
+image without annotated depth is skipped and counted (``skipped``), never scored as zeros. ``names()`` lists
+the items' names without reading them and ``fingerprint()`` what identifies the set (evaluate's ``run.json``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,7 +19,7 @@ from typing import Any, Optional, Union
 import cv2
 import numpy as np
 
-from patchwrap.camera import Intrinsics
+from patchwrap.camera import Intrinsics, read_kitti_calibration
 
 __all__ = ["ManifestDataset", "KITTIEigen", "NYUv2", "Cityscapes", "read_rgb", "read_depth_png", "read_kitti_calib",
            "NYU_K"]
@@ -53,22 +55,33 @@ def read_depth_png(path: PathLike, scale: float) -> np.ndarray:
     return raw.astype(np.float32) / np.float32(scale)
 
 
-def read_kitti_calib(path: PathLike, camera: str = "02") -> np.ndarray:
-    """K of a camera from KITTI raw's ``calib_cam_to_cam.txt`` (its ``P_rect_XX`` line)."""
-    p = _existing(path, "KITTI calibration")
-    for line in p.read_text().splitlines():
-        key, _, rest = line.partition(":")
-        if key.strip() == f"P_rect_{camera}":
-            return Intrinsics.from_projection(np.array(rest.split(), dtype=np.float64).reshape(3, 4)).numpy()
-    raise ValueError(f"{p} has no P_rect_{camera} line")
+#: K from KITTI raw's ``calib_cam_to_cam.txt`` (``P_rect_02``) or an object calibration (``P2``): the core's reader.
+read_kitti_calib = read_kitti_calibration
 
 
 class _Dataset:
     samples: list[dict[str, Any]]
     skipped: list[str]
+    #: attributes naming the folders read (what ``fingerprint`` records)
+    _roots: tuple[str, ...] = ("root",)
 
     def __len__(self) -> int:
         return len(self.samples)
+
+    def names(self) -> list[str]:
+        """Every item's ``"name"``, in order, without reading an image."""
+        return [self._name(s) for s in self.samples]
+
+    def _name(self, sample: dict[str, Any]) -> str:
+        return str(sample["name"])
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What identifies this data set in an evaluation's ``run.json``: its type, folders, item count and names."""
+        out: dict[str, Any] = {"type": type(self).__name__}
+        for attr in self._roots:
+            out[attr] = str(Path(getattr(self, attr)).resolve())
+        names = self.names()
+        return {**out, "count": len(names), "names": names}
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         for i in range(len(self)):
@@ -100,12 +113,21 @@ class ManifestDataset(_Dataset):
                 raise ValueError(f"{manifest}: sample {i} lacks {', '.join(missing)}")
             self.samples.append(e)
         self.skipped = []
+        self.manifest = manifest
+        self._manifest_sha256 = hashlib.sha256(manifest.read_bytes()).hexdigest()
+
+    def _name(self, sample: dict[str, Any]) -> str:
+        return Path(sample["image"]).stem
+
+    def fingerprint(self) -> dict[str, Any]:
+        # the manifest also holds each sample's K and depth scale: its hash tells an edited one
+        return {**super().fingerprint(), "manifest_sha256": self._manifest_sha256}
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         e = self.samples[i]
         return {"image": read_rgb(self.root / e["image"]),
                 "depth": read_depth_png(self.root / e["depth"], float(e["depth_scale"])),
-                "K": Intrinsics.from_matrix(np.asarray(e["K"])).numpy(), "name": Path(e["image"]).stem}
+                "K": Intrinsics.from_matrix(np.asarray(e["K"])).numpy(), "name": self._name(e)}
 
 
 class KITTIEigen(_Dataset):
@@ -117,6 +139,8 @@ class KITTIEigen(_Dataset):
     ``<date>/<drive> <frame> l`` (Monodepth). Images without annotated depth are skipped and listed in
     ``skipped`` (652 of the 697 Eigen test images have it).
     """
+
+    _roots = ("raw_root", "depth_root")
 
     def __init__(self, raw_root: PathLike, depth_root: PathLike, split_file: PathLike) -> None:
         self.raw_root, self.depth_root = Path(raw_root), Path(depth_root)
@@ -152,7 +176,7 @@ class KITTIEigen(_Dataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         s = self.samples[i]
         if s["calib"] not in self._calib:
-            self._calib[s["calib"]] = read_kitti_calib(s["calib"])
+            self._calib[s["calib"]] = read_kitti_calibration(s["calib"])
         return {"image": read_rgb(s["image"]), "depth": read_depth_png(s["depth"], 256.0),
                 "K": self._calib[s["calib"]], "name": s["name"]}
 
@@ -183,10 +207,13 @@ class NYUv2(_Dataset):
                 else:
                     self.skipped.append(str(rgb.relative_to(self.root)))
 
+    def _name(self, sample: dict[str, Any]) -> str:
+        return str(Path(sample["image"]).relative_to(self.root).with_suffix(""))
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         s = self.samples[i]
         return {"image": read_rgb(s["image"]), "depth": read_depth_png(s["depth"], 1000.0), "K": NYU_K.copy(),
-                "name": str(Path(s["image"]).relative_to(self.root).with_suffix(""))}
+                "name": self._name(s)}
 
 
 class Cityscapes(_Dataset):

@@ -4,12 +4,17 @@ Each method is scored on the common pixels every configuration predicts (the pap
 its own valid pixels, over the whole image and per third (left, centre, right: the paper's table 2).
 Per-image results are appended to ``per_image.jsonl`` as they are computed, so an interrupted run
 continues where it stopped; the report (``report.md``, ``summary.json``, ``per_image.csv``) is made from
-that file.
+that file. ``run.json`` beside it holds the run's fingerprint (``run_fingerprint``: methods, each wrapper's
+settings, constraints, adapter and model class, the data set's folders and item names, the scoring options,
+and what the caller adds, e.g. the CLI's model factory and checkpoint files): a run resumes only into a
+folder whose fingerprint is its own, otherwise ``evaluate`` refuses (``RunMismatchError``) unless
+``force=True``, which discards the old results.
 """
 
 from __future__ import annotations
 
 import csv
+import inspect
 import io
 import json
 import os
@@ -20,16 +25,126 @@ from typing import Any, Optional
 
 import numpy as np
 
-from patchwrap.io import atomic_write, colorize_depth, draw_layout, write_image, write_json
+from patchwrap.io import atomic_write, colorize_depth, draw_layout, inverse_depth_range, write_image, write_json
 from patchwrap.validation import check_image
 from patchwrap.wrapper import PatchWrapper
 
 from .metrics import METRIC_KEYS, aggregate, depth_metrics, region_masks
 
-__all__ = ["evaluate", "render_report", "REGIONS"]
+__all__ = ["evaluate", "render_report", "run_fingerprint", "RunMismatchError", "REGIONS", "LOG_FILE", "RUN_FILE"]
 
 REGIONS = ("all", "left", "centre", "right")
 TABLE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "d1", "d2", "d3")
+LOG_FILE = "per_image.jsonl"
+RUN_FILE = "run.json"
+#: wrapper settings that say how a run computes, not what: they may change between a run and its resumption
+_EXECUTION_SETTINGS = {"batch_size"}
+
+
+class RunMismatchError(ValueError):
+    """``out_dir`` holds per-image results of a different evaluation (its ``run.json`` differs)."""
+
+
+def _qualname(obj: Any) -> str:
+    """``module.Qualname`` of a class or function, else of the object's class (stable across processes)."""
+    target = obj if isinstance(obj, type) or inspect.isfunction(obj) or inspect.ismethod(obj) else type(obj)
+    return f"{getattr(target, '__module__', '?')}.{getattr(target, '__qualname__', type(target).__name__)}"
+
+
+def _wrapper_fingerprint(wrapper: Any) -> dict[str, Any]:
+    settings = getattr(wrapper, "settings", None)
+    if settings is None:  # a duck-typed wrapper: its class is all there is to see
+        return {"type": _qualname(wrapper)}
+    fields = settings.model_dump(exclude=_EXECUTION_SETTINGS)
+    if callable(fields.get("weight")):
+        fields["weight"] = _qualname(fields["weight"])
+    adapter = wrapper.model
+    inner = getattr(adapter, "model", None)
+    return {"settings": fields, "constraints": wrapper.constraints.model_dump(mode="json"),
+            "adapter": _qualname(adapter), "model": None if inner is None else _qualname(inner)}
+
+
+def _dataset_fingerprint(dataset: Any) -> dict[str, Any]:
+    own = getattr(dataset, "fingerprint", None)
+    if callable(own):  # patchwrap.evals.datasets: type, folders, count and names
+        return dict(own())
+    if isinstance(dataset, (list, tuple)) and all(isinstance(item, Mapping) for item in dataset):
+        names = [str(item["name"]) for item in dataset]  # in memory already: names cost nothing
+        return {"count": len(names), "names": names}
+    # anything else would have to load every item to name it: its class and size
+    return {"type": _qualname(dataset), "count": len(dataset) if hasattr(dataset, "__len__") else None}
+
+
+def run_fingerprint(
+    wrappers: Mapping[str, Any],
+    dataset: Any,
+    *,
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+    crop: Optional[str] = None,
+    extra: Optional[Mapping[str, Any]] = None,
+) -> dict[str, Any]:
+    """What an evaluation computes, as JSON data (``run.json``): the methods; per wrapper its settings
+    (but ``batch_size``), the constraints it plans with now, its adapter and model class; the data set (its
+    ``fingerprint()``, else the items' names and count); the scoring options; ``extra`` (what the caller
+    knows beyond the objects: the CLI adds the model factory, the adapter name and checkpoint files).
+    ``dataset`` is read for its ``fingerprint()`` or, a list of items, for their names; it is never iterated
+    otherwise (a generator: pass the list of its items)."""
+    fp = {
+        "methods": sorted(wrappers),
+        "wrappers": {name: _wrapper_fingerprint(w) for name, w in wrappers.items()},
+        "dataset": _dataset_fingerprint(dataset),
+        "options": {"min_depth": min_depth, "max_depth": max_depth, "crop": crop},
+        "extra": dict(extra or {}),
+    }
+    return json.loads(json.dumps(fp, default=str))  # the form it takes once read back from run.json
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _changes(old: Any, new: Any, key: str = "") -> list[str]:
+    """Dotted keys whose values differ between two fingerprints, each with its old and new value."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for k in sorted(set(old) | set(new)):
+            sub = f"{key}.{k}" if key else k
+            if k not in old:
+                out.append(f"{sub}: (absent) -> {_short(new[k])}")
+            elif k not in new:
+                out.append(f"{sub}: {_short(old[k])} -> (absent)")
+            else:
+                out += _changes(old[k], new[k], sub)
+        return out
+    if old == new:
+        return []
+    if isinstance(old, list) and isinstance(new, list) and len(old) + len(new) > 8:
+        added, removed = [v for v in new if v not in old], [v for v in old if v not in new]
+        return [f"{key}: {len(old)} -> {len(new)} entries (added {_short(added, 60)}, removed {_short(removed, 60)})"]
+    return [f"{key}: {_short(old)} -> {_short(new)}"]
+
+
+def _check_resume(out: Path, fingerprint: dict[str, Any], done: Mapping[str, Any]) -> None:
+    """Refuse to reuse ``done`` (rows of ``out``'s log) unless ``out``'s ``run.json`` is this fingerprint."""
+    if not done:
+        return  # nothing to reuse
+    run_path = out / RUN_FILE
+    advice = ("pass --force (patchwrap eval) or force=True (evaluate) to discard them and evaluate afresh, "
+              "or choose another --out / out_dir")
+    if not run_path.is_file():
+        raise RunMismatchError(f"{out / LOG_FILE} holds {len(done)} per-image results but no {RUN_FILE} says what "
+                               f"computed them; {advice}")
+    try:
+        old = json.loads(run_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RunMismatchError(f"cannot read {run_path} ({exc}); {advice}") from None
+    changes = _changes(old, fingerprint)
+    if changes:
+        listed = "; ".join(changes[:8]) + (f"; and {len(changes) - 8} more" if len(changes) > 8 else "")
+        raise RunMismatchError(f"{out / LOG_FILE} holds {len(done)} per-image results of a different evaluation "
+                               f"(what changed since {RUN_FILE}: {listed}); {advice}")
 
 
 def _score(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, **opts: Any) -> dict[str, dict[str, float]]:
@@ -50,6 +165,14 @@ def _done(path: Path) -> dict[str, dict]:
     return done
 
 
+def _ends_mid_line(path: Path) -> bool:
+    if not path.is_file() or not path.stat().st_size:
+        return False
+    with open(path, "rb") as fh:
+        fh.seek(-1, os.SEEK_END)
+        return fh.read(1) != b"\n"
+
+
 def evaluate(
     wrappers: Mapping[str, PatchWrapper],
     dataset: Iterable[Mapping[str, Any]],
@@ -60,24 +183,39 @@ def evaluate(
     crop: Optional[str] = None,
     figures: int = 2,
     progress: bool = True,
+    force: bool = False,
+    fingerprint_extra: Optional[Mapping[str, Any]] = None,
 ) -> dict[str, Any]:
     """Score every configuration in ``wrappers`` (name -> PatchWrapper) on ``dataset``; returns the summary.
 
     ``crop`` is a standard evaluation crop (``patchwrap.evals.metrics.crop_mask``); ``figures`` how many images get a
-    qualitative figure. Results land in ``out_dir`` (see the module docstring).
+    qualitative figure. Results land in ``out_dir`` (see the module docstring). Rows already in its
+    ``per_image.jsonl`` are reused only when its ``run.json`` equals this run's fingerprint (``run_fingerprint``,
+    with ``fingerprint_extra`` for what the objects do not show, such as checkpoint files); otherwise
+    ``RunMismatchError`` (a ValueError) names what changed. ``force=True`` discards the old results instead.
     """
     if not wrappers:
         raise ValueError("wrappers must name at least one PatchWrapper configuration")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    log_path = out / "per_image.jsonl"
-    done = _done(log_path)
+    log_path = out / LOG_FILE
     opts = dict(min_depth=min_depth, max_depth=max_depth, crop=crop)
     items = list(dataset) if not hasattr(dataset, "__len__") else dataset
+    fingerprint = run_fingerprint(wrappers, dataset if callable(getattr(dataset, "fingerprint", None)) else items,
+                                  **opts, extra=fingerprint_extra)
+    if force:
+        for old in (log_path, *out.glob("figure_[0-9][0-9][0-9].png")):
+            old.unlink(missing_ok=True)
+    done = _done(log_path)
+    _check_resume(out, fingerprint, done)
+    write_json(out / RUN_FILE, fingerprint)
     from tqdm import tqdm
 
     t0 = time.perf_counter()
+    cut = _ends_mid_line(log_path)
     with open(log_path, "a") as log:
+        if cut:
+            log.write("\n")  # a line cut by a crash stays on its own line (ignored), not glued to the next row
         for i, item in enumerate(tqdm(items, desc="evaluate", unit="image", disable=not progress)):
             name = item["name"]
             if name in done:
@@ -148,21 +286,13 @@ def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequenc
 def _figure(path: Path, item: Mapping[str, Any], preds: Mapping[str, Any], gt: np.ndarray, max_depth: float) -> None:
     """Image and ground truth, then per method: its patch layout drawn on the image, its depth (the ground
     truth's colour scale) and its abs-rel error map (bright = large)."""
-    import cv2
-
     batch, _, _ = check_image(item["image"], "image")
     rgb = (batch[0].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
     valid_gt = gt > 0
-    inv_gt = np.zeros_like(gt)
-    inv_gt[valid_gt] = 1.0 / gt[valid_gt]
-    lo, hi = (np.percentile(inv_gt[valid_gt], [2, 98]) if valid_gt.any() else (1 / max_depth, 1.0))
+    scale = inverse_depth_range(gt, valid_gt) or (1 / max_depth, 1.0)
 
     def shared(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        inv = np.zeros_like(depth)
-        inv[valid] = 1.0 / np.maximum(depth[valid], 1e-6)
-        norm = np.clip((inv - lo) / max(hi - lo, 1e-12), 0, 1)
-        colored = cv2.cvtColor(cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA), cv2.COLOR_BGR2RGB)
-        return np.where(valid[..., None], colored, 0).astype(np.uint8)
+        return colorize_depth(depth, valid, inv_range=scale)
 
     panels = [rgb, shared(gt, valid_gt)]
     for p in preds.values():

@@ -5,6 +5,11 @@ depth model patch by patch on images or folders of images; ``patchwrap predict -
 generated scene with exact depth; ``patchwrap eval DATA`` compares full / crop / warp on a data set;
 ``patchwrap demo`` runs the bundled street-world model; ``patchwrap finetune CONFIG.yaml [--resume]``
 fine-tunes a model on warped patches; ``patchwrap adapters`` lists the registered adapters.
+
+Errors in the command's own arguments (``UsageError``: a bad ``--K`` or ``--calib`` file, a missing or
+unreadable image, a ``--model`` that does not import, bad ``--methods`` / ``--checkpoint`` / ``--constraints``,
+an ``--out`` holding another evaluation, a fine-tuning config error) print ``patchwrap: error: ...`` and
+exit with status 2; any other exception (a model's own error, a library bug) propagates with its traceback.
 """
 
 from __future__ import annotations
@@ -13,32 +18,48 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 import torch
 
-from .camera import Intrinsics
+from .camera import Intrinsics, read_kitti_calibration
 from .constraints import InputConstraints
 from .io import colorize_depth, draw_layout, write_depth_png, write_image, write_json, write_npy
+from .validation import check_layout_options
 from .wrapper import PatchWrapper
 
-__all__ = ["main", "load_factory", "read_calibration"]
+__all__ = ["main", "load_factory", "read_calibration", "UsageError", "MissingInputError"]
 
 DEMO_SIZE = (375, 1242)
 DEMO_HFOV_DEG = 100.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
+class UsageError(ValueError):
+    """An argument of the command that cannot be used: ``main`` reports it as ``patchwrap: error: ...``
+    and returns 2, without a traceback. Nothing else is turned into an exit status."""
+
+
+class MissingInputError(UsageError, FileNotFoundError):
+    """An input image or folder (or data set) named on the command line does not exist."""
+
+
 def load_factory(spec: str) -> Any:
-    """Import ``module:factory`` and call it with no arguments; returns the model it builds."""
+    """Import ``module:factory`` and call it with no arguments; returns the model it builds.
+
+    A spec that does not name an importable callable raises ``UsageError``; errors of the factory itself
+    propagate."""
     from .registry import import_object
 
-    factory = import_object(spec, "--model")
+    try:
+        factory = import_object(spec, "--model")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     if not callable(factory):
-        raise ValueError(f"--model: {spec!r} is not callable")
+        raise UsageError(f"--model: {spec!r} is not callable")
     return factory()
 
 
@@ -48,6 +69,24 @@ def _parse_size(text: str) -> tuple[int, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected HxW, e.g. 300x450, got {text!r}") from None
     return h, w
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _parse_device(text: str) -> str:
+    try:
+        torch.device(text)
+    except (RuntimeError, ValueError):
+        raise argparse.ArgumentTypeError(f"not a torch device (cpu, cuda, cuda:1, mps, ...): {text!r}") from None
+    return text
 
 
 def _parse_K(text: str) -> np.ndarray:
@@ -65,21 +104,24 @@ def _parse_K(text: str) -> np.ndarray:
     raise argparse.ArgumentTypeError(f"--K must hold 4 values fx,fy,cx,cy or 9 (row-major 3x3), got {len(values)}")
 
 
-def read_calibration(path: Path, camera: str = "2") -> np.ndarray:
-    """K from a calibration file: KITTI ``calib_cam_to_cam.txt`` (``P_rect_02``), KITTI object
-    calibration (``P2:``), or JSON with ``"K"`` (a data manifest's first entry)."""
+def read_calibration(path: Path, camera: str = "02") -> np.ndarray:
+    """K from a ``--calib`` file: KITTI ``calib_cam_to_cam.txt`` (``P_rect_02``) or KITTI object calibration
+    (``P2:``) through ``patchwrap.camera.read_kitti_calibration``, or JSON with ``"K"`` (a data manifest's
+    first entry). Any problem with the file raises ``UsageError``."""
+    path = Path(path)
     if not path.is_file():
-        raise ValueError(f"--calib: no file {path}")
-    text = path.read_text()
-    if path.suffix == ".json":
-        data = json.loads(text)
-        data = data[0] if isinstance(data, list) else data
-        return Intrinsics.from_matrix(np.asarray(data["K"] if isinstance(data, dict) else data)).numpy()
-    for line in text.splitlines():
-        key, _, rest = line.partition(":")
-        if key.strip() in (f"P_rect_0{camera}", f"P{camera}"):
-            return Intrinsics.from_projection(np.array(rest.split(), dtype=np.float64).reshape(3, 4)).numpy()
-    raise ValueError(f"--calib: {path} has no P_rect_0{camera} or P{camera} line, and is not JSON with 'K'")
+        raise UsageError(f"--calib: no file {path}")
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(path.read_text())
+            data = data[0] if isinstance(data, list) else data
+            return Intrinsics.from_matrix(np.asarray(data["K"] if isinstance(data, dict) else data)).numpy()
+        except (ValueError, TypeError, KeyError, IndexError) as exc:
+            raise UsageError(f"--calib: {path} is not JSON with a 3x3 'K' ({type(exc).__name__}: {exc})") from None
+    try:
+        return read_kitti_calibration(path, camera)
+    except ValueError as exc:
+        raise UsageError(f"--calib: {exc}, and is not JSON with 'K'") from None
 
 
 def _image_files(inputs: Sequence[Path]) -> list[Path]:
@@ -90,10 +132,19 @@ def _image_files(inputs: Sequence[Path]) -> list[Path]:
         elif item.is_file():
             files.append(item)
         else:
-            raise ValueError(f"no image or folder {item}")
+            raise MissingInputError(f"no image or folder {item}")
     if not files:
-        raise ValueError(f"no images found in {', '.join(map(str, inputs))}")
+        raise MissingInputError(f"no images found in {', '.join(map(str, inputs))}")
     return files
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise UsageError(f"cannot read image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -114,13 +165,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="InputConstraints as JSON, e.g. '{\"stride\": 32, \"render_focal\": 715}'")
     p.add_argument("--method", choices=["warp", "crop", "full"], default="warp")
     p.add_argument("--patch-size", type=_parse_size, default=None, help="HxW")
-    p.add_argument("--num-patches", type=int, default=None)
+    p.add_argument("--num-patches", type=_positive_int, default=None)
     p.add_argument("--focal", type=float, default=None, help="patch focal f' (warp only)")
-    p.add_argument("--rows", type=int, default=1)
+    p.add_argument("--rows", type=_positive_int, default=1)
     p.add_argument("--padding", type=float, default=0.0)
     p.add_argument("--rotation", choices=["upright", "paper"], default="upright")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--device", default=None)
+    p.add_argument("--batch-size", type=_positive_int, default=16)
+    p.add_argument("--device", type=_parse_device, default=None)
     p.add_argument("--out", type=Path, default=Path("outputs/predict"), help="output folder")
     sub.add_parser("adapters", help="list the registered adapters and their default constraints")
     dm = sub.add_parser("demo", help="the bundled street-world model on an unseen 120-degree world frame: "
@@ -140,28 +191,45 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--constraints", type=str, default=None)
     e.add_argument("--methods", default="full,crop,warp", help="comma-separated methods to compare")
     e.add_argument("--patch-size", type=_parse_size, default=None, help="HxW for crop and warp")
-    e.add_argument("--num-patches", type=int, default=None)
+    e.add_argument("--num-patches", type=_positive_int, default=None)
     e.add_argument("--focal", type=float, default=None, help="patch focal f' for warp")
     e.add_argument("--crop", choices=["garg", "eigen", "nyu_eigen", "kb"], default=None, help="evaluation crop")
     e.add_argument("--min-depth", type=float, default=1e-3)
     e.add_argument("--max-depth", type=float, default=80.0)
     e.add_argument("--figures", type=int, default=2, help="images that get a qualitative figure")
-    e.add_argument("--batch-size", type=int, default=16)
-    e.add_argument("--device", default=None)
+    e.add_argument("--batch-size", type=_positive_int, default=16)
+    e.add_argument("--device", type=_parse_device, default=None)
     e.add_argument("--out", type=Path, default=Path("outputs/eval"))
+    e.add_argument("--force", action="store_true",
+                   help="discard the results already in --out (of another model, checkpoint, method set, data or "
+                        "options: see its run.json) and evaluate afresh")
     return parser
+
+
+def _file_stamp(path: Optional[Path]) -> Optional[dict[str, Any]]:
+    """A checkpoint file as the run fingerprint sees it: resolved path, size and modification time."""
+    if path is None:
+        return None
+    st = path.stat()
+    return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
 def run_eval(args: argparse.Namespace) -> dict:
     from patchwrap.evals.datasets import ManifestDataset
-    from patchwrap.evals.evaluate import evaluate
+    from patchwrap.evals.evaluate import RunMismatchError, evaluate
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in ("full", "crop", "warp")]
     if not methods or bad:
-        raise ValueError(f"--methods must list full, crop and/or warp, got {args.methods!r}")
-    wrappers = {}
+        raise UsageError(f"--methods must list full, crop and/or warp, got {args.methods!r}")
     checkpoints = _checkpoints(args.checkpoint, methods)
+    try:
+        dataset = ManifestDataset(args.data)
+    except FileNotFoundError as exc:
+        raise MissingInputError(str(exc)) from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    wrappers = {}
     for m in methods:
         ns = argparse.Namespace(**vars(args))
         ns.method, ns.rows, ns.padding, ns.rotation = m, 1, 0.0, "upright"
@@ -171,9 +239,14 @@ def run_eval(args: argparse.Namespace) -> dict:
         elif m == "crop":
             ns.focal = None
         wrappers[m] = _wrapper(ns)
-    dataset = ManifestDataset(args.data)
-    return evaluate(wrappers, dataset, args.out, min_depth=args.min_depth, max_depth=args.max_depth, crop=args.crop,
-                    figures=args.figures)
+    # what the wrapper objects do not show: how the model was made and which weights it loaded
+    extra = {"model_factory": args.model, "adapter": args.adapter,
+             "checkpoints": {m: _file_stamp(checkpoints[m]) for m in methods}}
+    try:
+        return evaluate(wrappers, dataset, args.out, min_depth=args.min_depth, max_depth=args.max_depth,
+                        crop=args.crop, figures=args.figures, force=args.force, fingerprint_extra=extra)
+    except RunMismatchError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def _checkpoints(text: Optional[str], methods: Sequence[str]) -> dict[str, Optional[Path]]:
@@ -184,30 +257,49 @@ def _checkpoints(text: Optional[str], methods: Sequence[str]) -> dict[str, Optio
     for part in text.split(","):
         method, _, path = part.partition("=")
         if method.strip() not in methods or not path.strip():
-            raise ValueError(f"--checkpoint must be FILE or method=FILE,... with methods among {', '.join(methods)}, "
+            raise UsageError(f"--checkpoint must be FILE or method=FILE,... with methods among {', '.join(methods)}, "
                              f"got {part!r}")
         out[method.strip()] = Path(path.strip())
     return out
 
 
 def _wrapper(args: argparse.Namespace) -> PatchWrapper:
-    model = load_factory(args.model)
-    if isinstance(model, torch.nn.Module) and args.device:
-        model = model.to(args.device)
+    """The PatchWrapper the arguments describe; every argument is checked (``UsageError``) before the model is built."""
+    from .registry import get_adapter
+
     options = dict(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches, focal=args.focal,
                    rows=args.rows, padding=args.padding, rotation=args.rotation, batch_size=args.batch_size,
                    device=args.device)
+    try:  # the options alone (the model's own constraints are checked when the wrapper is built)
+        check_layout_options(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches,
+                             focal=args.focal, rows=args.rows, padding=args.padding, rotation=args.rotation,
+                             constraints=InputConstraints())
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     if args.constraints is not None:
-        options["constraints"] = InputConstraints.model_validate_json(args.constraints)
+        try:
+            options["constraints"] = InputConstraints.model_validate_json(args.constraints)
+        except ValueError as exc:  # pydantic's ValidationError: bad JSON or a bad field
+            raise UsageError(f"--constraints: {exc}") from None
     if args.adapter is not None:
-        wrapper = PatchWrapper.from_adapter(args.adapter, model, **options)
-        if args.checkpoint is not None:
-            # the wrapper plans from the adapter's current constraints: a checkpoint may carry its training focal
-            print(wrapper.model.load_checkpoint(args.checkpoint))
-        return wrapper
+        try:
+            get_adapter(args.adapter)
+        except ValueError as exc:
+            raise UsageError(f"--adapter: {exc}") from None
+    elif args.checkpoint is not None:
+        raise UsageError("--checkpoint needs --adapter (the adapter knows the family's checkpoint layout)")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        raise MissingInputError(f"--checkpoint: no file {args.checkpoint}")
+    model = load_factory(args.model)
+    if isinstance(model, torch.nn.Module) and args.device:
+        model = model.to(args.device)
+    if args.adapter is None:
+        return PatchWrapper(model, **options)
+    wrapper = PatchWrapper.from_adapter(args.adapter, model, **options)
     if args.checkpoint is not None:
-        raise ValueError("--checkpoint needs --adapter (the adapter knows the family's checkpoint layout)")
-    return PatchWrapper(model, **options)
+        # the wrapper plans from the adapter's current constraints: a checkpoint may carry its training focal
+        print(wrapper.model.load_checkpoint(args.checkpoint))
+    return wrapper
 
 
 def _save(out: Path, stem: str, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray, layout) -> int:
@@ -219,35 +311,37 @@ def _save(out: Path, stem: str, rgb: np.ndarray, depth: np.ndarray, valid: np.nd
     return clipped
 
 
+def _read_jobs(files: Sequence[Path]) -> Iterator[tuple[str, np.ndarray, np.ndarray, None]]:
+    """One image at a time, read when its turn comes: a folder is never held in memory whole."""
+    for f in files:
+        rgb = _read_rgb(f)
+        yield f.stem, rgb, rgb, None
+
+
 def run_predict(args: argparse.Namespace) -> dict:
     if args.demo == bool(args.images):
-        raise ValueError("give image files or folders, or --demo (not both)")
-    wrapper = _wrapper(args)
-    results = []
+        raise UsageError("give image files or folders, or --demo (not both)")
     if args.demo:
         from .synthetic import demo_camera, render_scene
 
+        wrapper = _wrapper(args)
         K = args.K if args.K is not None else demo_camera(DEMO_SIZE, DEMO_HFOV_DEG)
         image_t, truth = render_scene(DEMO_SIZE, K)
         rgb = (image_t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-        jobs = [("demo", image_t, rgb, truth.numpy())]
+        jobs: Iterable[tuple[str, Any, np.ndarray, Optional[np.ndarray]]] = [("demo", image_t, rgb, truth.numpy())]
+        total = 1
         write_image(args.out / "demo_image.png", rgb)
     else:
-        import cv2
-
         if args.K is None and args.calib is None:
-            raise ValueError("give the camera: --K fx,fy,cx,cy or --calib FILE")
+            raise UsageError("give the camera: --K fx,fy,cx,cy or --calib FILE")
         K = args.K if args.K is not None else read_calibration(args.calib)
-        jobs = []
-        for f in _image_files(args.images):
-            bgr = cv2.imread(str(f), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise ValueError(f"cannot read image {f}")
-            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            jobs.append((f.stem, rgb, rgb, None))
+        files = _image_files(args.images)
+        wrapper = _wrapper(args)
+        jobs, total = _read_jobs(files), len(files)
     from tqdm import tqdm
 
-    for stem, image, rgb, truth in tqdm(jobs, desc="predict", unit="image", disable=len(jobs) < 2):
+    results = []
+    for stem, image, rgb, truth in tqdm(jobs, total=total, desc="predict", unit="image", disable=total < 2):
         t0 = time.perf_counter()
         pred = wrapper.predict(image, K)
         seconds = time.perf_counter() - t0
@@ -287,8 +381,13 @@ def list_adapter_rows() -> list[tuple[str, str, str]]:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the command; returns its exit status: 0, or 2 for an argument the command cannot use (argparse's
+    own errors and ``UsageError``, reported on stderr). Every other exception propagates."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse reported a bad argument (status 2) or printed --help (0)
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     try:
         if args.command == "adapters":
             for name, doc, constraints in list_adapter_rows():
@@ -303,9 +402,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                   "per_image.csv, figure_000.png")
             return 0
         if args.command == "finetune":
-            from patchwrap.finetune import train
+            from patchwrap.finetune import ConfigError, train
 
-            weights = train(args.config, resume=args.resume)
+            try:
+                weights = train(args.config, resume=args.resume)
+            except ConfigError as exc:  # the config file is this command's argument
+                raise UsageError(str(exc)) from None
             print(f"fine-tuned weights: {weights}")
             return 0
         if args.command == "eval":
@@ -315,7 +417,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                   "per_image.csv, per_image.jsonl, figure_*.png")
             return 0
         summary = run_predict(args)
-    except (ValueError, TypeError, FileNotFoundError) as exc:
+    except UsageError as exc:
         print(f"patchwrap: error: {exc}", file=sys.stderr)
         return 2
     for entry in summary["images"]:

@@ -7,12 +7,13 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import cv2
 import numpy as np
 
-__all__ = ["atomic_write", "write_depth_png", "write_json", "write_npy", "colorize_depth", "write_image", "draw_layout"]
+__all__ = ["atomic_write", "write_depth_png", "write_json", "write_npy", "colorize_depth", "inverse_depth_range",
+           "write_image", "draw_layout"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
@@ -82,14 +83,31 @@ def write_json(path, data: Any) -> Path:
     return atomic_write(path, write)
 
 
-def colorize_depth(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Inverse-depth colour map (near = bright) as (H, W, 3) uint8 RGB, black where not valid."""
+def inverse_depth_range(depth: np.ndarray, valid: np.ndarray) -> Optional[tuple[float, float]]:
+    """The 2nd and 98th percentiles of inverse depth (1/m) over the valid pixels, None when none is valid:
+    ``colorize_depth``'s default scale, and the shared scale of maps drawn beside one another."""
+    if not valid.any():
+        return None
+    inv = (1.0 / np.maximum(depth[valid], 1e-6)).astype(np.float32)
+    lo, hi = np.percentile(inv, [2, 98])
+    return lo, hi  # numpy float64 scalars: the colour map is computed in float64 with them
+
+
+def colorize_depth(depth: np.ndarray, valid: np.ndarray, *,
+                   inv_range: Optional[tuple[float, float]] = None) -> np.ndarray:
+    """Inverse-depth colour map (near = bright, OpenCV's MAGMA) as (H, W, 3) uint8 RGB, black where not valid.
+
+    ``inv_range`` = (lo, hi) in 1/m maps lo to dark and hi to bright (values beyond are clipped); by default
+    ``inverse_depth_range`` of the map itself. Give several maps one ``inv_range`` to draw them on one scale.
+    """
     out = np.zeros((*depth.shape, 3), np.uint8)
     if not valid.any():
         return out
-    inv = np.zeros_like(depth, dtype=np.float32)
-    inv[valid] = 1.0 / depth[valid]
-    lo, hi = np.percentile(inv[valid], [2, 98])
+    if inv_range is None:
+        inv_range = inverse_depth_range(depth, valid)
+    lo, hi = inv_range
+    inv = np.zeros(depth.shape, dtype=np.float32)
+    inv[valid] = 1.0 / np.maximum(depth[valid], 1e-6)
     norm = np.clip((inv - lo) / max(hi - lo, 1e-12), 0, 1)
     colored = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
     out[valid] = cv2.cvtColor(colored, cv2.COLOR_BGR2RGB)[valid]

@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from patchwrap import Intrinsics
+from patchwrap.camera import read_kitti_calibration
 from patchwrap.geometry import patch_intrinsics
 
 # KITTI raw 2011_09_26, P_rect_02 (the 4th column carries the stereo baseline).
@@ -310,3 +311,45 @@ def test_patch_intrinsics_centre(h, w, f):
     # the geometric centre: a flipped patch keeps its K' (DESIGN.md)
     intr = Intrinsics.from_matrix(Kp)
     _close(intr.flipped(w), intr, tol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# KITTI calibration files
+
+
+def test_read_kitti_calibration_reads_both_kitti_formats(tmp_path):
+    raw = tmp_path / "calib_cam_to_cam.txt"
+    raw.write_text("calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n"
+                   "P_rect_00: 7.215377e+02 0 6.095593e+02 0 0 7.215377e+02 1.728540e+02 0 0 0 1 0\n"
+                   "P_rect_02: " + " ".join(f"{v:e}" for row in KITTI_P for v in row) + "\n"
+                   "P_rect_03: 7.215377e+02 0 6.095593e+02 -3.395242e+02 0 7.215377e+02 1.728540e+02 2.199936e+00 "
+                   "0 0 1 2.729905e-03\n")
+    obj = tmp_path / "000008.txt"
+    obj.write_text("P0: 707.0493 0 604.0814 0 0 707.0493 180.5066 0 0 0 1 0\n"
+                   "P2: " + " ".join(str(v) for row in KITTI_P for v in row) + "\n"
+                   "R0_rect: 1 0 0 0 1 0 0 0 1\n")
+    for path in (raw, obj):
+        for camera in ("02", "2", 2):
+            K = read_kitti_calibration(path, camera)
+            assert K.dtype == np.float64 and K.shape == (3, 3)
+            np.testing.assert_allclose(K, KITTI_K)
+    assert read_kitti_calibration(raw)[0, 2] == pytest.approx(KITTI_CX)  # camera 02 by default
+    assert read_kitti_calibration(obj, "00")[1, 2] == pytest.approx(180.5066)
+    assert read_kitti_calibration(raw, 3)[0, 0] == pytest.approx(KITTI_F)
+
+
+def test_read_kitti_calibration_errors_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="KITTI calibration not found"):
+        read_kitti_calibration(tmp_path / "none.txt")
+    path = tmp_path / "calib.txt"
+    path.write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(ValueError, match="calib.txt has no P_rect_02 or P2 line"):
+        read_kitti_calibration(path)
+    path.write_text("P2: 721.5 0 609.6 0 0 721.5\n")
+    with pytest.raises(ValueError, match="P2 must hold 12 numbers"):
+        read_kitti_calibration(path)
+    path.write_text("P_rect_02: 721.5 3 609.6 0 0 721.5 172.9 0 0 0 1 0\n")  # skew: not a pinhole K
+    with pytest.raises(ValueError, match="calib.txt: P_rect_02: K must have the form"):
+        read_kitti_calibration(path)
+    with pytest.raises(ValueError, match="camera must be a KITTI camera number"):
+        read_kitti_calibration(path, "left")

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import cv2
 import numpy as np
 import pytest
 
-from patchwrap.cli import load_factory, main, read_calibration
+from patchwrap.cli import MissingInputError, UsageError, load_factory, main, read_calibration
 
 ORACLE = "patchwrap.synthetic:distance_oracle"
 
@@ -59,8 +62,30 @@ def test_read_calibration_formats(tmp_path):
     js.write_text(json.dumps([{"K": [[500, 0, 320], [0, 500, 240], [0, 0, 1]]}]))
     assert read_calibration(js)[1, 1] == 500
     (tmp_path / "bad.txt").write_text("nothing here\n")
-    with pytest.raises(ValueError, match="P_rect_02"):
+    with pytest.raises(UsageError, match="P_rect_02"):
         read_calibration(tmp_path / "bad.txt")
+    (tmp_path / "bad.json").write_text('{"k": 1}')
+    with pytest.raises(UsageError, match="not JSON with a 3x3 'K'"):
+        read_calibration(tmp_path / "bad.json")
+    with pytest.raises(UsageError, match="--calib: no file"):
+        read_calibration(tmp_path / "missing.txt")
+
+
+def test_cli_calibration_goes_through_the_core_reader(tmp_path, monkeypatch):
+    import patchwrap.camera
+    import patchwrap.cli
+
+    seen = []
+
+    def spy(path, camera="02"):
+        seen.append((path, camera))
+        return patchwrap.camera.read_kitti_calibration(path, camera)
+
+    monkeypatch.setattr(patchwrap.cli, "read_kitti_calibration", spy)
+    calib = tmp_path / "000008.txt"
+    calib.write_text("P2: 721.5377 0 609.5593 44.85 0 721.5377 172.854 0.2 0 0 1 0.003\n")
+    assert read_calibration(calib)[1, 2] == pytest.approx(172.854)
+    assert seen == [(calib, "02")]
 
 
 def test_depths_beyond_the_png_range_are_clipped_and_counted(tmp_path, capsys, monkeypatch):
@@ -97,10 +122,120 @@ def test_adapters_command_lists_the_builtins(capsys):
     (["--model", ORACLE], "or --demo"),
     (["--demo", "--model", ORACLE, "--checkpoint", "w.pth"], "needs --adapter"),
     (["--demo", "--model", ORACLE, "--adapter", "nope"], "unknown adapter"),
+    (["--demo", "--model", ORACLE, "--adapter", "callable", "--checkpoint", "missing.pth"], "--checkpoint: no file"),
+    (["--demo", "--model", ORACLE, "--K", "700,700,600"], "--K must hold 4 values"),
+    (["--demo", "--model", ORACLE, "--K", "0,700,600,180"], "--K: Intrinsics focal lengths must be > 0"),
+    (["missing.png", "--model", ORACLE, "--calib", "no_calib.txt"], "--calib: no file"),
+    (["--demo", "--model", ORACLE, "--constraints", "{stride: 32"], "--constraints"),
+    (["--demo", "--model", ORACLE, "--constraints", '{"stride": 0}'], "--constraints"),
+    (["--demo", "--model", ORACLE, "--method", "crop", "--focal", "500"], "focal is refused with method='crop'"),
+    (["--demo", "--model", ORACLE, "--batch-size", "0"], "positive integer"),
+    (["--demo", "--model", ORACLE, "--device", "gpu0"], "not a torch device"),
 ])
 def test_errors_are_reported_not_raised(argv, message, capsys, tmp_path):
     assert main(["predict", *argv, "--out", str(tmp_path / "x")]) == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_a_missing_input_is_a_usage_error_and_a_file_not_found_error(tmp_path):
+    assert issubclass(MissingInputError, UsageError) and issubclass(MissingInputError, FileNotFoundError)
+    assert issubclass(UsageError, ValueError)
+
+
+BROKEN_MODELS = """
+import torch
+
+def type_error():
+    def model(images):
+        raise TypeError("a bug inside the model's forward")
+    return model
+
+def negative_depth():
+    def model(images):
+        return -torch.ones(images.shape[0], images.shape[2], images.shape[3])
+    return model
+
+def factory_bug():
+    return torch.nn.Linear(in_features="three")
+"""
+
+
+@pytest.mark.parametrize("factory,error,message", [
+    ("type_error", TypeError, "a bug inside the model's forward"),
+    ("negative_depth", ValueError, "non-finite or non-positive depth"),  # the library's own ValueError
+    ("factory_bug", TypeError, None),
+])
+def test_errors_of_the_model_propagate_with_their_traceback(factory, error, message, tmp_path, monkeypatch, capsys):
+    (tmp_path / "cli_broken_models.py").write_text(BROKEN_MODELS)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    _red_image(tmp_path / "a.png")
+    with pytest.raises(error, match=message):
+        main(["predict", str(tmp_path / "a.png"), "--K", "150,150,143.5,47.5", "--model", f"cli_broken_models:{factory}",
+              "--method", "full", "--out", str(tmp_path / "o")])
+    assert "patchwrap: error" not in capsys.readouterr().err
+
+
+def test_a_model_error_fails_the_command_with_a_traceback(tmp_path):
+    (tmp_path / "cli_broken_models.py").write_text(BROKEN_MODELS)
+    _red_image(tmp_path / "a.png")
+    argv = [sys.executable, "-m", "patchwrap", "predict", str(tmp_path / "a.png"), "--K", "150,150,143.5,47.5",
+            "--method", "full", "--out", str(tmp_path / "o"), "--model"]
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    broken = subprocess.run([*argv, "cli_broken_models:type_error"], capture_output=True, text=True, env=env)
+    assert broken.returncode not in (0, 2)
+    assert "Traceback" in broken.stderr and "TypeError: a bug inside the model's forward" in broken.stderr
+
+
+ORDER_MODEL = """
+import torch
+
+EVENTS = []
+
+def build():
+    def model(images):
+        EVENTS.append("predict")
+        return torch.full((images.shape[0], images.shape[2], images.shape[3]), 10.0)
+    return model
+"""
+
+
+def test_predict_streams_a_folder_one_image_at_a_time(tmp_path, monkeypatch, capsys):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(3):
+        _red_image(frames / f"{i:06d}.png")
+    (tmp_path / "cli_order_model.py").write_text(ORDER_MODEL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import cli_order_model
+
+    imread = cv2.imread
+
+    def recording_imread(path, *args):
+        cli_order_model.EVENTS.append(f"read {path.rsplit('/', 1)[-1]}")
+        return imread(path, *args)
+
+    monkeypatch.setattr(cv2, "imread", recording_imread)
+    assert main(["predict", str(frames), "--K", "150,150,143.5,47.5", "--model", "cli_order_model:build",
+                 "--method", "full", "--out", str(tmp_path / "o")]) == 0
+    # each image is read, predicted (and saved) before the next is read
+    assert cli_order_model.EVENTS == ["read 000000.png", "predict", "read 000001.png", "predict",
+                                      "read 000002.png", "predict"]
+
+
+def test_predict_writes_each_image_before_reading_the_next(tmp_path, capsys):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    _red_image(frames / "000000.png")
+    (frames / "000001.png").write_bytes(b"not a png")  # corrupt
+    _red_image(frames / "000002.png")
+    out = tmp_path / "o"
+    assert main(["predict", str(frames), "--K", "150,150,143.5,47.5", "--model", ORACLE, "--method", "full",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read image" in err and "000001.png" in err
+    assert (out / "000000_depth.npy").is_file() and (out / "000000_color.png").is_file()
+    assert not (out / "000002_depth.npy").exists()
 
 
 def test_load_factory_calls_the_factory():

@@ -44,6 +44,34 @@ def test_kitti_eigen_layout(tmp_path):
     assert item["depth"][1, 2] == 1.0 and item["depth"].sum() == 1.0  # 256 -> 1.0 m
     assert np.array_equal(item["image"], RGB)
     assert item["K"][0, 0] == pytest.approx(721.5377) and item["K"][1, 2] == pytest.approx(172.854)
+    fp = ds.fingerprint()
+    assert fp["type"] == "KITTIEigen" and fp["names"] == [f"{drive}/0000000069"] and fp["count"] == 1
+    assert fp["raw_root"] == str(raw.resolve()) and fp["depth_root"] == str(gt.resolve())
+
+
+def test_kitti_reader_takes_k_from_the_core_calibration_reader(tmp_path, monkeypatch):
+    import patchwrap.camera
+    import patchwrap.evals.datasets as datasets
+
+    assert datasets.read_kitti_calib is patchwrap.camera.read_kitti_calibration  # one reader, the old name kept
+    seen = []
+
+    def spy(path, camera="02"):
+        seen.append(path)
+        return patchwrap.camera.read_kitti_calibration(path, camera)
+
+    monkeypatch.setattr(datasets, "read_kitti_calibration", spy)
+    raw, gt = tmp_path / "raw", tmp_path / "depth"
+    drive = "2011_09_26_drive_0002_sync"
+    write_rgb(raw / "2011_09_26" / drive / "image_02" / "data" / "0000000069.png")
+    (raw / "2011_09_26" / "calib_cam_to_cam.txt").write_text(
+        "P_rect_02: 700 0 300 44.8 0 710 170 0.2 0 0 1 0.003\n")
+    write_u16(gt / drive / "proj_depth" / "groundtruth" / "image_02" / "0000000069.png", np.ones((4, 6)))
+    (tmp_path / "split.txt").write_text(f"2011_09_26/{drive} 69 l\n")
+    ds = KITTIEigen(raw, gt, tmp_path / "split.txt")
+    np.testing.assert_allclose(ds[0]["K"], [[700, 0, 300], [0, 710, 170], [0, 0, 1]])
+    ds[0]
+    assert seen == [raw / "2011_09_26" / "calib_cam_to_cam.txt"]  # read once per calibration file
 
 
 def test_nyu_bts_layout(tmp_path):
@@ -53,6 +81,7 @@ def test_nyu_bts_layout(tmp_path):
     ds = NYUv2(tmp_path)
     assert len(ds) == 1 and ds.skipped == ["bathroom/rgb_00046.jpg"]
     item = ds[0]
+    assert ds.names() == [item["name"]] == ["bathroom/rgb_00045"]
     assert (item["depth"] == 1.0).all()  # 1000 -> 1.0 m
     assert np.array_equal(item["K"], NYU_K)
     (tmp_path / "split.txt").write_text("bathroom/rgb_00045.jpg bathroom/sync_depth_00045.png 518.8579\n")
@@ -105,3 +134,6 @@ def test_manifest_dataset_reads_every_shared_manifest(name):
         np.testing.assert_allclose(item["depth"], raw / entry["depth_scale"], rtol=1e-6)
         assert (item["depth"] > 0).any()
         np.testing.assert_allclose(item["K"], entry["K"])
+    fp = ds.fingerprint()
+    assert fp["names"] == [item["name"] for item in ds] == ds.names()
+    assert fp["count"] == len(manifest) and fp["root"] == str(folder.resolve()) and len(fp["manifest_sha256"]) == 64

@@ -1,15 +1,18 @@
-"""patchwrap.evals.evaluate and `patchwrap eval`: oracles score perfectly, common pixels, resuming."""
+"""patchwrap.evals.evaluate and `patchwrap eval`: oracles score perfectly, common pixels, resuming (only into
+a folder whose run.json is the run's own)."""
 
 from __future__ import annotations
 
 import json
+import os
 
 import cv2
 import numpy as np
+import pytest
 
 from patchwrap import PatchWrapper
 from patchwrap.cli import main
-from patchwrap.evals.evaluate import evaluate
+from patchwrap.evals.evaluate import RunMismatchError, evaluate
 from patchwrap.synthetic import DistanceOracle, demo_camera, render_scene
 
 SIZE = (120, 360)
@@ -49,7 +52,50 @@ def test_common_pixels_shrink_to_what_every_method_predicts(tmp_path):
     assert thirds == crop_own
 
 
+class Interrupted(Exception):
+    pass
+
+
 def test_resuming_gives_the_same_report(tmp_path):
+    calls, crash_at = [], []
+
+    class Counting(DistanceOracle):
+        def forward(self, images, K):
+            calls.append(images.shape[0])
+            if len(calls) in crash_at:
+                raise Interrupted
+            return super().forward(images, K)
+
+    items = scene_items(3)
+    make = lambda: {"warp": PatchWrapper(Counting(), patch_size=(96, 144))}  # noqa: E731
+    evaluate(make(), items, tmp_path / "straight", progress=False, figures=0)
+    assert len(calls) == 3  # one model call per image
+    calls.clear()
+    crash_at.append(3)
+    with pytest.raises(Interrupted):  # the run stops at the third image
+        evaluate(make(), items, tmp_path / "resumed", progress=False, figures=0)
+    with open(tmp_path / "resumed" / "per_image.jsonl", "a") as fh:
+        fh.write('{"name": "scene_2", "comm')  # a line cut by the crash
+    calls.clear()
+    crash_at.clear()
+    evaluate(make(), items, tmp_path / "resumed", progress=False, figures=0)
+    assert len(calls) == 1  # only the third image was predicted again
+    a = json.loads((tmp_path / "straight" / "summary.json").read_text())
+    b = json.loads((tmp_path / "resumed" / "summary.json").read_text())
+    assert a == b
+    assert (tmp_path / "straight" / "per_image.csv").read_text() == (tmp_path / "resumed" / "per_image.csv").read_text()
+    calls.clear()
+    evaluate(make(), items, tmp_path / "resumed", progress=False, figures=0)  # the same run again: all reused
+    assert calls == []
+    rows = (tmp_path / "resumed" / "per_image.jsonl").read_text().splitlines()
+    assert sum(r.startswith('{"name": "scene_2", "common"') for r in rows) == 1  # the new row is not glued to the cut one
+
+
+def log_rows(out):
+    return [json.loads(line) for line in (out / "per_image.jsonl").read_text().splitlines()]
+
+
+def test_resuming_into_another_evaluation_is_refused_unless_forced(tmp_path):
     calls = []
 
     class Counting(DistanceOracle):
@@ -57,24 +103,42 @@ def test_resuming_gives_the_same_report(tmp_path):
             calls.append(images.shape[0])
             return super().forward(images, K)
 
-    items = scene_items(3)
-    make = lambda: {"warp": PatchWrapper(Counting(), patch_size=(96, 144))}  # noqa: E731
-    evaluate(make(), items, tmp_path / "straight", progress=False, figures=0)
-    evaluate(make(), items[:2], tmp_path / "resumed", progress=False, figures=0)  # interrupted after two images
-    with open(tmp_path / "resumed" / "per_image.jsonl", "a") as fh:
-        fh.write('{"name": "scene_2", "comm')  # a line cut by the crash
+    items = scene_items(2)
+    warp = lambda **kw: PatchWrapper(Counting(), patch_size=(96, 144), **kw)  # noqa: E731
+    evaluate({"warp": warp()}, items, tmp_path, progress=False, figures=0)
+    fingerprint = json.loads((tmp_path / "run.json").read_text())
+    assert fingerprint["methods"] == ["warp"] and fingerprint["dataset"]["names"] == ["scene_0", "scene_1"]
+    assert fingerprint["wrappers"]["warp"]["settings"]["patch_size"] == [96, 144]
+    assert fingerprint["wrappers"]["warp"]["model"].endswith("Counting")
+    first = log_rows(tmp_path)
     calls.clear()
-    evaluate(make(), items, tmp_path / "resumed", progress=False, figures=0)
-    assert len(calls) == 1  # only the third image was predicted again
-    a = json.loads((tmp_path / "straight" / "summary.json").read_text())
-    b = json.loads((tmp_path / "resumed" / "summary.json").read_text())
-    assert a == b
-    assert (tmp_path / "straight" / "per_image.csv").read_text() == (tmp_path / "resumed" / "per_image.csv").read_text()
+    other_methods = {"warp": warp(), "full": PatchWrapper(Counting(), method="full")}
+    with pytest.raises(RunMismatchError, match=r'methods: \["warp"\] -> \["full", "warp"\].*force=True') as info:
+        evaluate(other_methods, items, tmp_path, progress=False, figures=0)
+    assert isinstance(info.value, ValueError) and "--force" in str(info.value)
+    with pytest.raises(ValueError, match="settings.rows: 1 -> 2"):
+        evaluate({"warp": warp(rows=2)}, items, tmp_path, progress=False, figures=0)
+    with pytest.raises(ValueError, match="options.max_depth: 80.0 -> 30.0"):
+        evaluate({"warp": warp()}, items, tmp_path, progress=False, figures=0, max_depth=30.0)
+    with pytest.raises(ValueError, match="dataset.names"):
+        evaluate({"warp": warp()}, items[:1], tmp_path, progress=False, figures=0)
+    with pytest.raises(ValueError, match="extra.checkpoint"):
+        evaluate({"warp": warp()}, items, tmp_path, progress=False, figures=0, fingerprint_extra={"checkpoint": "b"})
+    assert calls == [] and log_rows(tmp_path) == first  # nothing was predicted, the old results are intact
+    summary = evaluate(other_methods, items, tmp_path, progress=False, figures=0, force=True)
+    assert len(calls) == 2 * len(items)  # everything predicted again, by both methods
+    rows = log_rows(tmp_path)
+    assert [r["name"] for r in rows] == ["scene_0", "scene_1"] and all(set(r["own"]) == {"full", "warp"} for r in rows)
+    assert summary["methods"] == ["warp", "full"]
+    assert json.loads((tmp_path / "run.json").read_text())["methods"] == ["full", "warp"]
+    calls.clear()
+    again = {"full": PatchWrapper(Counting(), method="full", batch_size=4), "warp": warp(batch_size=4)}
+    evaluate(again, items, tmp_path, progress=False, figures=0)  # the same run (batch size aside) resumes
+    assert calls == [] and log_rows(tmp_path) == rows
 
 
-def test_ground_truth_oracle_through_patchwrap_eval(tmp_path, monkeypatch, capsys):
-    """A model that returns the ground truth scores d1 = 1 and AbsRel = 0 with method='full'."""
-    data = tmp_path / "data"
+def write_manifest(data):
+    """Two flat-red images (red 60 and 180) with random sparse depth d0.png, d1.png (uint16 / 256) and a manifest."""
     data.mkdir()
     manifest = []
     rng = np.random.default_rng(0)
@@ -87,6 +151,12 @@ def test_ground_truth_oracle_through_patchwrap_eval(tmp_path, monkeypatch, capsy
         cv2.imwrite(str(data / f"d{i}.png"), depth)
         manifest.append({"image": f"im{i}.png", "depth": f"d{i}.png", "depth_scale": 256.0, "K": K.tolist()})
     (data / "manifest.json").write_text(json.dumps(manifest))
+    return data
+
+
+def test_ground_truth_oracle_through_patchwrap_eval(tmp_path, monkeypatch, capsys):
+    """A model that returns the ground truth scores d1 = 1 and AbsRel = 0 with method='full'."""
+    data = write_manifest(tmp_path / "data")
     (tmp_path / "gt_oracle.py").write_text(
         "import cv2, numpy as np, torch\n"
         f"DATA = {str(data)!r}\n"
@@ -110,3 +180,60 @@ def test_ground_truth_oracle_through_patchwrap_eval(tmp_path, monkeypatch, capsy
 def test_bad_methods_are_refused(tmp_path, capsys):
     assert main(["eval", str(tmp_path), "--model", "patchwrap.synthetic:distance_oracle", "--methods", "tiles"]) == 2
     assert "--methods" in capsys.readouterr().err
+
+
+CONST_MODEL = """
+import torch
+
+class ConstantDepth(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.depth = torch.nn.Parameter(torch.tensor(5.0))
+
+    def forward(self, images):
+        return self.depth.expand(images.shape[0], images.shape[2], images.shape[3]).clone()
+
+def build():
+    return ConstantDepth()
+"""
+
+
+def test_patchwrap_eval_refuses_another_checkpoint_or_method_set_without_force(tmp_path, monkeypatch, capsys):
+    import torch
+
+    data = write_manifest(tmp_path / "data")
+    (tmp_path / "eval_constant_model.py").write_text(CONST_MODEL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    a, b = tmp_path / "a.pth", tmp_path / "b.pth"
+    torch.save({"depth": torch.tensor(5.0)}, a)
+    torch.save({"depth": torch.tensor(9.0)}, b)
+    out = tmp_path / "o"
+    base = ["eval", str(data), "--model", "eval_constant_model:build", "--adapter", "callable", "--figures", "0",
+            "--out", str(out)]
+    assert main([*base, "--methods", "full", "--checkpoint", str(a)]) == 0
+    first = log_rows(out)
+    run = json.loads((out / "run.json").read_text())
+    assert run["extra"]["checkpoints"]["full"] == {"path": str(a.resolve()), "size": a.stat().st_size,
+                                                   "mtime_ns": a.stat().st_mtime_ns}
+    assert run["extra"]["model_factory"] == "eval_constant_model:build" and run["dataset"]["count"] == 2
+    capsys.readouterr()
+
+    assert main([*base, "--methods", "full", "--checkpoint", str(b)]) == 2  # another checkpoint file
+    err = capsys.readouterr().err
+    assert "extra.checkpoints.full.path" in err and "--force" in err and "Traceback" not in err
+    assert main([*base, "--methods", "full,crop", "--checkpoint", str(a)]) == 2  # another method set
+    err = capsys.readouterr().err
+    assert 'methods: ["full"] -> ["crop", "full"]' in err and "--force" in err
+    st = a.stat()
+    torch.save({"depth": torch.tensor(7.0)}, a)  # the same file, rewritten later with other weights
+    os.utime(a, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert main([*base, "--methods", "full", "--checkpoint", str(a)]) == 2
+    assert "extra.checkpoints.full.mtime_ns" in capsys.readouterr().err
+    assert log_rows(out) == first  # refusals leave the old results alone
+
+    assert main([*base, "--methods", "full", "--checkpoint", str(b), "--force"]) == 0  # recomputed with b
+    rows = log_rows(out)
+    assert len(rows) == 2 and rows[0]["own"]["full"] != first[0]["own"]["full"]
+    assert json.loads((out / "run.json").read_text())["extra"]["checkpoints"]["full"]["path"] == str(b.resolve())
+    assert main([*base, "--methods", "full", "--checkpoint", str(b)]) == 0  # the same run: resumes, nothing new
+    assert log_rows(out) == rows

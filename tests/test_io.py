@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from patchwrap.io import atomic_write, colorize_depth, write_json, write_npy
+from patchwrap.io import atomic_write, colorize_depth, inverse_depth_range, write_json, write_npy
 
 
 def test_interrupted_write_keeps_the_old_file(tmp_path):
@@ -35,3 +35,17 @@ def test_colorize_depth_black_where_invalid():
     rgb = colorize_depth(depth, valid)
     assert rgb.shape == (10, 20, 3) and rgb.dtype == np.uint8
     assert (rgb[~valid] == 0).all() and rgb[valid].max() > 0
+
+
+def test_colorize_depth_on_a_shared_scale():
+    depth = np.linspace(1, 50, 200, dtype=np.float32).reshape(10, 20)
+    valid = np.ones_like(depth, bool)
+    scale = inverse_depth_range(depth, valid)
+    assert np.array_equal(colorize_depth(depth, valid, inv_range=scale), colorize_depth(depth, valid))
+    near = depth.copy()
+    near[:5] = 1.0  # another map: on its own scale its colours shift, on the shared scale its far half keeps them
+    shared = colorize_depth(near, valid, inv_range=scale)
+    assert np.array_equal(shared[5:], colorize_depth(depth, valid)[5:])
+    assert not np.array_equal(colorize_depth(near, valid)[5:], shared[5:])
+    assert (colorize_depth(np.full_like(depth, 0.5), valid, inv_range=(1 / 50, 1.0)) == shared[0, 0]).all()  # clipped
+    assert inverse_depth_range(depth, np.zeros_like(valid)) is None
