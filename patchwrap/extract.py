@@ -99,8 +99,10 @@ def extract_patches(
     For a batch (B, 3, H, W) with a list of B layouts (K and N may differ per image) returns the flat
     (sum N, 3, h, w) tensor and the (sum N,) index of each patch's image. Warp patches are sampled
     bilinearly in one ``grid_sample`` call for the whole batch; crop patches are plain slices
-    (bit-exact). Patch pixels outside the image are set to ``fill`` (a value or RGB). uint8 images
-    give uint8 patches (warps rounded).
+    (bit-exact). Patch pixels outside the image are set to ``fill`` (a value or RGB). Warps sample in
+    float32 (float64 for float64 images) whatever the input dtype, and return the input's dtype:
+    float16 and bfloat16 patches are the float32 warp rounded once. uint8 images give uint8 patches
+    (warps rounded).
     """
     single = isinstance(layout, PatchLayout)
     if single:
@@ -122,8 +124,12 @@ def extract_patch_batch(
     counts = [len(lay) for lay in layouts]
     device = images.device
     index = torch.repeat_interleave(torch.arange(B, device=device), torch.tensor(counts, device=device))
-    work = images.dtype if images.is_floating_point() else torch.float32
-    fill_t = torch.as_tensor(fill, dtype=work, device=device).reshape(-1, 1, 1)
+    # sample in float32 at least: a half-precision grid cannot address a wide image (float16's spacing
+    # is 1 px beyond x = 1024, bfloat16's 8 px), and grid_sample's float16/bfloat16 CPU kernel returns
+    # NaN and values up to 3e38 even on an in-range grid; patches go back to the input dtype at the end
+    work = torch.float64 if images.dtype == torch.float64 else torch.float32
+    out_dtype = images.dtype if images.is_floating_point() else work
+    fill_t = torch.as_tensor(fill, dtype=out_dtype, device=device).reshape(-1, 1, 1)
     if fill_t.numel() not in (1, C):
         raise ValueError(f"fill must be a value or one per channel ({C}), got {fill!r}")
     if all(lay.patches[0].is_crop for lay in layouts):
@@ -153,7 +159,7 @@ def extract_patch_batch(
     keep = torch.cat([torch.arange(n, device=device) + b * n_max for b, n in enumerate(counts)])
     patches = sampled.reshape(B * n_max, C, h, w)[keep]
     valid = valid.reshape(B * n_max, h, w)[keep]
-    patches = torch.where(valid.unsqueeze(1), patches, fill_t)
+    patches = torch.where(valid.unsqueeze(1), patches.to(out_dtype), fill_t)
     if images.dtype == torch.uint8:
         patches = patches.round().clamp(0, 255).to(torch.uint8)
     return PatchBatch(patches, index, valid)

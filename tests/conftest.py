@@ -1,4 +1,7 @@
-"""Shared test helpers: where the real frames live, and what happens when they are missing."""
+"""Shared test helpers: where the real frames live, and what happens when they are missing.
+
+Model stand-ins shared by several test modules live in standins.py: test modules import them from there
+(``from standins import FakeCamera``), not from one another."""
 
 from __future__ import annotations
 
@@ -6,6 +9,9 @@ import os
 from pathlib import Path
 
 import pytest
+
+# the model stand-ins shared by several test modules (tests/standins.py): their asserts report like the tests'
+pytest.register_assert_rewrite("standins")
 
 #: Real KITTI, nuScenes and NYU frames, beside the checkout (never copied into the project).
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

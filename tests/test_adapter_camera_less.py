@@ -1,6 +1,6 @@
 """The camera-less adapters ``newcrfs``, ``dpt`` and ``depth_anything_v2`` against stand-ins of their families.
 
-Each stand-in is built from real layers (timm backbones with random weights) and reproduces the family's
+Each stand-in (tests/standins.py) is built from real layers (timm backbones with random weights) and reproduces the family's
 documented API (ADAPTERS.md, and the upstream files named in each adapter's docstring): the call
 ``model(x)``, what it accepts, its output shape and range, its module names (encoder prefixes), and, for
 DPT, the process-global activations dict. The families' own full-image recipes are computed here,
@@ -13,17 +13,16 @@ import functools
 import json
 import sys
 import threading
-import time
 import types
 import warnings
 
 import cv2
 import numpy as np
 import pytest
-import timm
 import torch
 import torch.nn.functional as F
 from conftest import require_data
+from standins import DepthAnythingV2Like, make_model
 from torch import nn
 
 from patchwrap import InputConstraints, PatchWrapper
@@ -41,126 +40,6 @@ IMAGENET = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
 HALF = ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5))
 #: The families' encoder parameters (ADAPTERS.md; upstream's lr groups).
 ENCODER_PREFIX = {"newcrfs": "backbone.", "dpt": "pretrained.", "depth_anything_v2": "pretrained."}
-
-#: a real timm ResNet (deep stem, four stages, strides 4-32), narrowed to run fast on a CPU; random weights.
-BACKBONE = "test_resnet"
-BACKBONE_ARGS = {"channels": (16, 24, 32, 48), "stem_width": 8}
-
-
-# ---------------------------------------------------------------------------------------------
-# stand-ins of the three families
-
-
-class NewCRFsLike(nn.Module):
-    """NeWCRFs' API: ``model(imgs)`` -> (B, 1, H, W) = sigmoid(...) * max_depth; encoder ``backbone.*``."""
-
-    def __init__(self, max_depth: float = 80.0):
-        super().__init__()
-        self.max_depth = max_depth
-        self.backbone = timm.create_model(BACKBONE, pretrained=False, features_only=True, out_indices=(1, 2, 3, 4),
-                                          **BACKBONE_ARGS)
-        ch = self.backbone.feature_info.channels()
-        self.decoder = nn.Conv2d(ch[-1], 16, 1)
-        self.disp_head1 = nn.Conv2d(ch[0] + 16, 1, 3, padding=1)
-        self.seen: list[torch.Tensor] = []
-
-    def forward(self, imgs):
-        assert imgs.shape[-2] % 32 == 0 and imgs.shape[-1] % 32 == 0, "NeWCRFs' stand-in takes multiples of 32"
-        self.seen.append(imgs.detach().clone())
-        f = self.backbone(imgs)
-        top = F.interpolate(self.decoder(f[-1]), size=f[0].shape[-2:], mode="bilinear", align_corners=False)
-        d = torch.sigmoid(self.disp_head1(torch.cat([f[0], top], 1)))
-        return F.interpolate(d, scale_factor=4, mode="bilinear", align_corners=False) * self.max_depth
-
-
-#: DPT keeps the backbone activations in one dict of its vit module, shared by every DPT model.
-dpt_activations: dict[str, torch.Tensor] = {}
-
-
-def _keep(name):
-    def hook(module, inputs, output):
-        dpt_activations[name] = output
-
-    return hook
-
-
-class DPTLike(nn.Module):
-    """DPT's API: ``model(x)`` -> (B, H, W); with ``invert`` z = 1 / max(scale y + shift, 1e-8) for the
-    head's non-negative y; the backbone's features travel through the module-level ``dpt_activations``
-    (``delay`` widens the window between writing and reading them, to expose the race)."""
-
-    def __init__(self, scale=0.00006016, shift=0.00579, invert=True, delay: float = 0.0):
-        super().__init__()
-        self.scale, self.shift, self.invert, self.delay = scale, shift, invert, delay
-        self.pretrained = timm.create_model(BACKBONE, pretrained=False, num_classes=0, global_pool="", **BACKBONE_ARGS)
-        for i, name in enumerate(("layer1", "layer2", "layer3", "layer4"), start=1):
-            getattr(self.pretrained, name).register_forward_hook(_keep(str(i)))
-        self.pretrained.activations = dpt_activations
-        self.scratch = nn.Module()
-        ch = [next(d["num_chs"] for d in self.pretrained.feature_info if d["module"] == f"layer{i}") for i in (1, 4)]
-        self.scratch.layer1_rn = nn.Conv2d(ch[0], 16, 3, padding=1)
-        self.scratch.layer4_rn = nn.Conv2d(ch[1], 16, 3, padding=1)
-        self.scratch.output_conv = nn.Sequential(nn.Conv2d(16, 1, 3, padding=1), nn.ReLU(True))
-        with torch.no_grad():  # so that y spans hundreds and z varies (random weights give 172.7 m otherwise)
-            self.scratch.output_conv[0].weight.mul_(400.0)
-            self.scratch.output_conv[0].bias.fill_(300.0)
-        self.seen: list[torch.Tensor] = []
-
-    def forward(self, x):
-        assert x.shape[-2] % 32 == 0 and x.shape[-1] % 32 == 0, "DPT's stand-in takes multiples of 32"
-        self.seen.append(x.detach().clone())
-        self.pretrained.forward_features(x)
-        if self.delay:
-            time.sleep(self.delay)
-        l1, l4 = self.pretrained.activations["1"], self.pretrained.activations["4"]
-        fused = self.scratch.layer1_rn(l1) + F.interpolate(self.scratch.layer4_rn(l4), size=l1.shape[-2:],
-                                                           mode="bilinear", align_corners=True)
-        y = F.interpolate(self.scratch.output_conv(fused), scale_factor=4, mode="bilinear", align_corners=True)
-        y = F.relu(y).squeeze(dim=1)
-        if not self.invert:
-            return y
-        z = self.scale * y + self.shift
-        z[z < 1e-8] = 1e-8
-        return 1.0 / z
-
-
-class DepthAnythingV2Like(nn.Module):
-    """Depth Anything V2 metric's API: ``model(x)`` -> (B, H, W) = sigmoid(...) * max_depth; H, W multiples
-    of 14 (asserted by the patch embedding); ``pretrained.*`` (a ViT with 14-pixel patches), ``depth_head.*``;
-    ``image2tensor`` picks CUDA whenever it exists, like upstream's."""
-
-    def __init__(self, max_depth: float = 80.0):
-        super().__init__()
-        self.max_depth = max_depth
-        self.pretrained = timm.models.vision_transformer.VisionTransformer(
-            img_size=518, patch_size=14, embed_dim=48, depth=2, num_heads=2, num_classes=0, global_pool="",
-            dynamic_img_size=True)
-        self.depth_head = nn.Sequential(nn.Conv2d(48, 16, 3, padding=1), nn.ReLU(), nn.Conv2d(16, 1, 1))
-        self.seen: list[torch.Tensor] = []
-        self.numpy_helper_calls = 0
-
-    def forward(self, x):
-        self.seen.append(x.detach().clone())
-        ph, pw = x.shape[-2] // 14, x.shape[-1] // 14
-        tokens = self.pretrained.forward_features(x)[:, self.pretrained.num_prefix_tokens:]
-        feat = tokens.transpose(1, 2).reshape(x.shape[0], -1, ph, pw)
-        d = torch.sigmoid(self.depth_head(feat))
-        d = F.interpolate(d, size=(ph * 14, pw * 14), mode="bilinear", align_corners=True)
-        return (d * self.max_depth).squeeze(1)
-
-    def image2tensor(self, raw_bgr, input_size=518):
-        self.numpy_helper_calls += 1
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-        rgb = cv2.cvtColor(raw_bgr, cv2.COLOR_BGR2RGB) / 255.0
-        t = torch.from_numpy(((rgb - IMAGENET[0]) / IMAGENET[1]).astype(np.float32)).permute(2, 0, 1)[None]
-        return t.to(device), raw_bgr.shape[:2]
-
-
-def make_model(family: str, seed: int = 0, **kw) -> nn.Module:
-    torch.manual_seed(seed)
-    cls = {"newcrfs": NewCRFsLike, "dpt": DPTLike, "depth_anything_v2": DepthAnythingV2Like}[family]
-    return cls(**kw).eval()
-
 
 # ---------------------------------------------------------------------------------------------
 # data and the families' own recipes (written from their documentation, not from the adapters)

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 pytest.importorskip("transformers", reason="transformers is not installed (pip install 'patchwrap[hf]'): "
                                            "the hf adapter cannot be exercised on the real classes")
 
+from standins import make_dpt, reinit  # noqa: E402
 from transformers import (  # noqa: E402
     BeitConfig,
     DepthAnythingConfig,
@@ -50,29 +51,6 @@ IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 KITTI_SCALE, KITTI_SHIFT = 0.00006016, 0.00579
 
 
-def _reinit(model: torch.nn.Module) -> None:
-    """transformers initialises convolutions with std 0.02: activations vanish through the heads and
-    the map is constant. PyTorch's default init keeps them alive."""
-    for mod in model.modules():
-        if isinstance(mod, (torch.nn.Conv2d, torch.nn.ConvTranspose2d, torch.nn.Linear)):
-            mod.reset_parameters()
-
-
-def make_dpt(seed: int = 0) -> DPTForDepthEstimation:
-    """dpt-large style (own ViT): hidden 32, 4 layers, patch 16, image 64."""
-    torch.manual_seed(seed)
-    cfg = DPTConfig(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64, image_size=64,
-                    patch_size=16, backbone_out_indices=[0, 1, 2, 3], neck_hidden_sizes=[8, 16, 32, 32],
-                    fusion_hidden_size=16)
-    model = DPTForDepthEstimation(cfg).eval()
-    _reinit(model)
-    with torch.no_grad():  # inverse-depth units: x of 0..500 -> 1 / (s x + t) of about 28..172 m
-        last = model.head.head[4]
-        last.weight.mul_(4000.0)
-        last.bias.fill_(150.0)
-    return model
-
-
 def make_dpt_dinov2(seed: int = 0) -> DPTForDepthEstimation:
     """DPT with a Dinov2 backbone (patch 14): its output is 16/14 of the input."""
     torch.manual_seed(seed)
@@ -80,7 +58,7 @@ def make_dpt_dinov2(seed: int = 0) -> DPTForDepthEstimation:
                       patch_size=14, out_indices=[1, 2, 3, 4], reshape_hidden_states=False)
     cfg = DPTConfig(backbone_config=bb, hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16)
     model = DPTForDepthEstimation(cfg).eval()
-    _reinit(model)
+    reinit(model)
     with torch.no_grad():
         model.head.head[4].weight.mul_(4000.0)
         model.head.head[4].bias.fill_(150.0)
@@ -96,7 +74,7 @@ def make_depth_anything(seed: int = 0, max_depth: float = 80) -> DepthAnythingFo
                               fusion_hidden_size=16, head_hidden_size=8, depth_estimation_type="metric",
                               max_depth=max_depth)
     model = DepthAnythingForDepthEstimation(cfg).eval()
-    _reinit(model)
+    reinit(model)
     with torch.no_grad():  # spread the sigmoid over (0, max_depth)
         model.head.conv3.weight.mul_(20.0)
     return model
@@ -463,7 +441,7 @@ def _depth_pro(encoder_patch: int) -> DepthProForDepthEstimation:
                          num_fov_head_layers=2, image_model_config=dict(sub), patch_model_config=dict(sub),
                          fov_model_config=dict(sub))
     model = DepthProForDepthEstimation(cfg).eval()
-    _reinit(model)
+    reinit(model)
     with torch.no_grad():
         model.head.layers[4].bias.fill_(0.05)
         model.fov_model.head.layers[4].weight.mul_(0.01)

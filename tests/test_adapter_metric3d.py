@@ -1,6 +1,6 @@
 """The ``metric3d`` adapter against a small stand-in of the Metric3D model (CPU, random weights).
 
-The stand-in is built from real layers and reproduces the family's documented API and quirks, as read in
+The stand-in (tests/standins.py) is built from real layers and reproduces the family's documented API and quirks, as read in
 YvanYin/Metric3D at commit eb5b6fac0dc155e4e52f576e304fbf11655ff339 (``hubconf.py``,
 ``mono/model/monodepth_model.py``, ``mono/model/decode_heads/*.py``):
 - ``model.inference({'input': x})`` -> (pred (B,1,H,W), confidence (B,1,H,W), output dict), ``no_grad``;
@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from torch import nn
+from standins import StandInMetric3D, TinyRAFTDecoder
 
 from patchwrap import InputConstraints, PatchWrapper
 from patchwrap.adapters.metric3d import Metric3DAdapter
@@ -39,180 +39,6 @@ K_KITTI = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0
 ON_CUDA_MACHINE = torch.cuda.is_available()
 
 torch.set_num_threads(min(2, torch.get_num_threads()))
-
-
-# ------------------------------------------------------------------------------------------ the stand-in
-
-
-class _UpstreamBins:
-    """The upstream decoders' depth bins, quirks included (device "cuda" hard-coded, sized by the batch)."""
-
-    num_depth_regressor_anchor: int
-    min_val: float
-    max_val: float
-
-    def get_bins(self, bins_num):
-        v = torch.linspace(math.log(self.min_val), math.log(self.max_val), bins_num, device="cuda")
-        return torch.exp(v)
-
-    def register_depth_expectation_anchor(self, bins_num, B):
-        bins = self.get_bins(bins_num).unsqueeze(0).repeat(B, 1)
-        self.register_buffer("depth_expectation_anchor", bins, persistent=False)
-
-    def expectation(self, prob):
-        B = prob.shape[0]
-        if "depth_expectation_anchor" not in self._buffers:
-            self.register_depth_expectation_anchor(self.num_depth_regressor_anchor, B)
-        anchor = self.depth_expectation_anchor[:B, ...]
-        return torch.sum(prob * anchor.view(*anchor.shape, 1, 1), 1).unsqueeze(1)
-
-
-class TinyViTEncoder(nn.Module):
-    """Patch embedding at 1/14 (a ViT's), a 1/28 level and a full-resolution stem."""
-
-    def __init__(self, c: int = 24) -> None:
-        super().__init__()
-        self.patch_embed = nn.Conv2d(3, c, 14, stride=14)
-        self.block = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.GELU())
-        self.down = nn.Conv2d(c, c, 2, stride=2)
-        self.stem = nn.Conv2d(3, 1, 3, padding=1)
-
-    def forward(self, x):
-        f14 = self.block(self.patch_embed(x))
-        return [self.stem(x), f14, self.down(f14)]
-
-
-class TinyRAFTDecoder(_UpstreamBins, nn.Module):
-    """v2-like: 256 log bins in [0.1, 200], a few refinement steps, clamp like upstream."""
-
-    num_depth_regressor_anchor = 256
-    min_val, max_val = 0.1, 200.0
-    iters = 2
-
-    def __init__(self, c: int = 24) -> None:
-        super().__init__()
-        self.fuse = nn.Conv2d(c, c, 3, padding=1)
-        self.depth_regressor = nn.Conv2d(c, self.num_depth_regressor_anchor, 1)
-        self.update = nn.Conv2d(c + 1, 1, 3, padding=1)
-        self.conf_head = nn.Conv2d(c, 1, 1)
-        self.normal_head = nn.Conv2d(c, 4, 1)
-        self.relu = nn.ReLU()
-        with torch.no_grad():  # random bins otherwise average to a near-constant depth
-            self.depth_regressor.weight.mul_(8.0)
-
-    def clamp(self, x):
-        y = self.relu(x - self.min_val) + self.min_val
-        return self.max_val - self.relu(self.max_val - y)
-
-    def forward(self, features, **kwargs):
-        f1, f14, f28 = features
-        size = f1.shape[-2:]
-        x = torch.relu(self.fuse(f14 + F.interpolate(f28, size=f14.shape[-2:], mode="nearest")))
-        d = self.expectation(self.depth_regressor(x).softmax(dim=1))
-        detail = torch.exp(0.3 * torch.tanh(f1))  # full-resolution texture, so resampling details show
-
-        def up(t):
-            return F.interpolate(t, size=size, mode="bilinear", align_corners=False)
-
-        conf = self.conf_head(x)
-        preds, confs = [], []
-        if self.training:
-            preds.append(self.clamp(up(d) * detail))
-            confs.append(up(conf))
-        for _ in range(self.iters):
-            d = d * torch.exp(0.1 * torch.tanh(self.update(torch.cat([x, torch.log(d)], 1))))
-            conf = conf + 0.05
-            preds.append(self.clamp(up(d) * detail))
-            confs.append(up(conf))
-        n = self.normal_head(x)
-        normal = F.interpolate(torch.cat([F.normalize(n[:, :3], dim=1), F.elu(n[:, 3:]) + 1.01], 1), size=size)
-        return dict(prediction=preds[-1], predictions_list=preds, confidence=confs[-1], confidence_list=confs,
-                    prediction_normal=normal)
-
-
-class TinyConvNeXtEncoder(nn.Module):
-    def __init__(self, c: int = 24) -> None:
-        super().__init__()
-        self.stem4 = nn.Conv2d(3, c, 4, stride=4)
-        self.down8 = nn.Conv2d(c, c, 2, stride=2)
-        self.down32 = nn.Conv2d(c, c, 4, stride=4)
-        self.stem = nn.Conv2d(3, 1, 3, padding=1)
-
-    def forward(self, x):
-        f8 = torch.relu(self.down8(self.stem4(x)))
-        return [self.stem(x), f8, self.down32(f8)]
-
-
-class TinyHourglassDecoder(_UpstreamBins, nn.Module):
-    """v1-like: 512 bins over [0.3, 150], a residual on (depth, mesh grid, features), no clamp."""
-
-    num_depth_regressor_anchor = 512
-    min_val, max_val = 0.3, 150.0
-
-    def __init__(self, c: int = 24) -> None:
-        super().__init__()
-        self.fuse = nn.Conv2d(c, c, 3, padding=1)
-        self.depth_regressor_2 = nn.Conv2d(c, self.num_depth_regressor_anchor, 1)
-        self.conv_up_2 = nn.Conv2d(1 + 2 + c, 1, 3, padding=1)
-        self.conf_head = nn.Conv2d(c, 1, 1)
-        with torch.no_grad():
-            self.depth_regressor_2.weight.mul_(8.0)
-
-    def create_mesh_grid(self, height, width, batch, device="cuda", set_buffer=True):
-        y, x = torch.meshgrid([torch.arange(0, height, dtype=torch.float32, device=device),
-                               torch.arange(0, width, dtype=torch.float32, device=device)], indexing="ij")
-        return torch.stack((x, y)).unsqueeze(0).repeat(batch, 1, 1, 1)
-
-    def forward(self, features, **kwargs):
-        f1, f8, f32 = features
-        size = f1.shape[-2:]
-        x = torch.relu(self.fuse(f8 + F.interpolate(f32, size=f8.shape[-2:], mode="nearest")))
-        d = self.expectation(self.depth_regressor_2(x).softmax(dim=1))
-        B, _, H, W = d.shape
-        grid = self.create_mesh_grid(H, W, B) / max(H, W)
-        res = torch.tanh(self.conv_up_2(torch.cat([d, grid[:B, ...], x], 1)))
-        depth = F.interpolate(d, size=size, mode="bilinear", align_corners=False) + 0.1 * F.interpolate(
-            res, size=size, mode="bilinear", align_corners=False)
-        conf = F.interpolate(self.conf_head(x), size=size, mode="nearest")
-        return dict(prediction=depth, confidence=conf, pred_logit=None)
-
-
-class TinyDensePred(nn.Module):
-    def __init__(self, version: str) -> None:
-        super().__init__()
-        self.stride = 28 if version == "v2" else 32
-        self.encoder = TinyViTEncoder() if version == "v2" else TinyConvNeXtEncoder()
-        self.decoder = TinyRAFTDecoder() if version == "v2" else TinyHourglassDecoder()
-
-    def forward(self, input, **kwargs):
-        H, W = input.shape[-2:]
-        # upstream gives an output of another size otherwise; the stand-in refuses outright
-        assert H % self.stride == 0 and W % self.stride == 0, f"sides must be multiples of {self.stride}"
-        return self.decoder(self.encoder(input), **kwargs)
-
-
-class StandInMetric3D(nn.Module):
-    """hubconf-style ``DepthModel``: ``forward(data)`` -> (pred, conf, dict); ``inference`` = no_grad forward.
-
-    ``return_dict=True`` makes ``forward`` return the dict alone (the form ADAPTERS.md describes).
-    """
-
-    def __init__(self, version: str = "v2", seed: int = 0, return_dict: bool = False) -> None:
-        super().__init__()
-        torch.manual_seed(seed)
-        self.depth_model = TinyDensePred(version)
-        self.return_dict = return_dict
-
-    def forward(self, data):
-        out = self.depth_model(**data)
-        if self.return_dict:
-            return out
-        return out["prediction"], out["confidence"], out
-
-    def inference(self, data):
-        with torch.no_grad():
-            out = self.depth_model(**data)
-        return out["prediction"], out["confidence"], out
 
 
 def kitti_like_image(size=KITTI_SIZE, seed: int = 0) -> np.ndarray:

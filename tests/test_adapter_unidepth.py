@@ -1,6 +1,6 @@
 """The ``unidepth`` adapter against a stand-in that reproduces UniDepth's documented API and quirks.
 
-The stand-in (real Conv2d/Linear layers, random weights) follows what lpiccinelli-eth/UniDepth at
+The stand-in (tests/standins.py; real Conv2d/Linear layers, random weights) follows what lpiccinelli-eth/UniDepth at
 8d8cfe4c7ee15297099983607febf0d4f32eb3d6 does, as read there and written anew here:
 - V2 ``infer(rgb 0-255, camera=None | K | Camera)``: /255 and ImageNet normalisation inside; pads W/H into
   [0.5, 2.5] (padded side computed as ``int(H * (W / H))``, float truncation included), resizes into the
@@ -19,12 +19,10 @@ so a wrong K changes the depth and the tests see it.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
+from standins import FakeCamera, StandInUniDepth
 
 import patchwrap.adapters.unidepth as ud
 from patchwrap import PatchWrapper
@@ -38,208 +36,6 @@ K_KITTI = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0
 KITTI_SIZE = (375, 1242)
 #: 0.2 Mpx, x14, W/H 2.33: a size V2 infer passes through unchanged (small, for speed)
 SMALL = (294, 686)
-
-
-# ----------------------------------------------------------------------------------------- the stand-in
-class FakeCamera:
-    """What the adapter relies on from ``unidepth.utils.camera``: ``Pinhole(K=...)`` shares K's storage;
-    ``crop`` / ``resize`` edit it in place; ``torch.cat`` of cameras is a batch whose members keep their
-    own K; rays of one camera are computed for a batch of 1, so a (B, 3, 3) K fails for B > 1."""
-
-    def __init__(self, K=None, members=None):
-        self.members = members
-        self.K = K if members is None else torch.cat([m.K for m in members])
-
-    @classmethod
-    def __torch_function__(cls, func, types, args=(), kwargs=None):
-        if func is torch.cat:
-            flat = []
-            for c in args[0]:
-                flat.extend(c.members if c.members is not None else [c])
-            return FakeCamera(members=flat)
-        return NotImplemented
-
-    def _each(self):
-        return self.members if self.members is not None else [self]
-
-    def crop(self, left, top):
-        for c in self._each():
-            c.K[..., 0, 2] -= left
-            c.K[..., 1, 2] -= top
-        return FakeCamera(members=self.members) if self.members is not None else self
-
-    def resize(self, factor):
-        for c in self._each():
-            c.K[..., :2, :] *= factor
-        return FakeCamera(members=self.members) if self.members is not None else self
-
-    def get_rays(self, shapes):
-        b, h, w = shapes
-        if self.members is not None:
-            return torch.cat([m.get_rays((1, h, w)) for m in self.members])
-        ys, xs = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
-        uv = torch.stack([xs, ys, torch.ones_like(xs)]).reshape(1, 3, -1)
-        rays = (torch.inverse(self.K.float()) @ uv).reshape(1, 3, h, w)  # fails for a batched K
-        return rays / rays.square().sum(1, keepdim=True).sqrt()
-
-
-def _rays_from(K, h, w):
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=K.dtype) + 0.5, torch.arange(w, dtype=K.dtype) + 0.5, indexing="ij")
-    uv = torch.stack([xs, ys, torch.ones_like(xs)]).reshape(1, 3, -1)
-    rays = (torch.inverse(K) @ uv).reshape(K.shape[0], 3, h, w)
-    return rays / rays.square().sum(1, keepdim=True).sqrt()
-
-
-class PixelEncoder(torch.nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.patch_embed = torch.nn.Conv2d(3, 16, 14, stride=14)
-        self.block = torch.nn.Conv2d(16, 16, 3, padding=1)
-
-    def forward(self, x):
-        if x.shape[-2] % 14 or x.shape[-1] % 14:
-            raise ValueError(f"input {tuple(x.shape[-2:])} is not a multiple of the patch size 14")
-        f = F.gelu(self.patch_embed(x))
-        return f + F.gelu(self.block(f))
-
-
-class PixelDecoder(torch.nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.depth_head = torch.nn.Conv2d(16, 1, 3, padding=1)
-        self.confidence_head = torch.nn.Conv2d(16, 1, 1)
-        self.camera_head = torch.nn.Linear(16, 4)
-
-    def forward(self, f, size):
-        h, w = size
-        up = lambda t: F.interpolate(t, size=size, mode="bilinear", align_corners=False)  # noqa: E731
-        logr = up(0.7 * torch.tanh(self.depth_head(f))) + math.log(20.0)
-        logc = up(torch.tanh(self.confidence_head(f)))
-        p = torch.tanh(self.camera_head(f.mean((2, 3))))
-        K = torch.zeros(f.shape[0], 3, 3, dtype=f.dtype)
-        K[:, 0, 0] = w * (0.9 + 0.2 * p[:, 0])
-        K[:, 1, 1] = K[:, 0, 0] * (1 + 0.05 * p[:, 1])
-        K[:, 0, 2] = w / 2 + 0.05 * w * p[:, 2]
-        K[:, 1, 2] = h / 2 + 0.05 * h * p[:, 3]
-        K[:, 2, 2] = 1.0
-        return logr, logc, K
-
-
-class StandInUniDepth(torch.nn.Module):
-    """UniDepth V2 (``version="v2"``) or V1 as documented above, with ``calls`` recording each call."""
-
-    def __init__(self, version="v2", seed=0):
-        super().__init__()
-        torch.manual_seed(seed)
-        self.version = version
-        self.pixel_encoder = PixelEncoder()
-        self.pixel_decoder = PixelDecoder()
-        if version == "v2":
-            self.shape_constraints = {"ratio_bounds": [0.5, 2.5], "pixels_min": 200000, "pixels_max": 600000,
-                                      "shape_mult": 14}
-        else:
-            self.image_shape = [462, 616]
-        self.calls = []
-
-    @property
-    def device(self):
-        return next(self.parameters()).device
-
-    def encode_decode(self, inputs, image_metas=()):
-        x = inputs["image"]
-        B, _, H, W = x.shape
-        cam = inputs["camera"] if self.version == "v1" else inputs.get("camera")
-        self.calls.append(("encode_decode", None if cam is None else cam.K.detach().clone(), (H, W)))
-        if cam is not None:
-            inputs["rays"] = cam.get_rays((B, H, W))
-        logr, logc, K_pred = self.pixel_decoder(self.pixel_encoder(x), (H, W))
-        if self.version == "v2" and cam is not None:
-            rays, f_used = inputs["rays"], cam.K[:, 0, 0].float()
-        else:
-            rays, f_used = _rays_from(K_pred, H, W), K_pred[:, 0, 0]
-        radius = torch.exp(logr) * (f_used / 500.0).view(-1, 1, 1, 1)
-        points = rays * radius
-        out = {"depth": points[:, 2:3], "points": points, "rays": rays, "intrinsics": K_pred}
-        if self.version == "v2":
-            out.update(radius=radius, confidence=torch.exp(logc))
-        return inputs, out
-
-    @torch.no_grad()
-    def infer(self, rgb, camera=None, normalize=True):
-        return self._infer_v2(rgb, camera) if self.version == "v2" else self._infer_v1(rgb, camera)
-
-    def _infer_v2(self, rgb, camera):
-        if rgb.ndim == 3:
-            rgb = rgb[None]
-        if isinstance(camera, torch.Tensor):
-            camera = FakeCamera(K=camera)  # shares the caller's storage, as upstream's Pinhole(K=camera)
-        self.calls.append(("infer", None if camera is None else camera.K.clone(), tuple(rgb.shape[-2:])))
-        B, _, H, W = rgb.shape
-        lo_r, hi_r = self.shape_constraints["ratio_bounds"]
-        p_lo, p_hi = self.shape_constraints["pixels_min"], self.shape_constraints["pixels_max"]
-        if getattr(self, "resolution_level", None) is not None:
-            step = (p_hi - p_lo) / 10
-            p_lo, p_hi = p_lo + self.resolution_level * step, p_lo + (self.resolution_level + 1) * step
-        t = min(hi_r, max(lo_r, W / H))
-        if W / H > t:
-            Hp, Wp = int(W / t), W
-            pt, pl = (Hp - H) // 2, 0
-        else:
-            Hp, Wp = H, int(H * t)
-            pt, pl = 0, (Wp - W) // 2
-        pb, pr = Hp - H - pt, Wp - W - pl
-        s = (min(p_hi, max(p_lo, Hp * Wp)) / (Hp * Wp)) ** 0.5
-        nh, nw = math.ceil(int(Hp * s) / 14) * 14, math.ceil(int(Wp * s) / 14) * 14
-        mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-        std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-        x = (rgb.float() / 255.0 - mean) / std
-        x = F.interpolate(F.pad(x, (pl, pr, pt, pb), value=0.0), size=(nh, nw), mode="bilinear", align_corners=False)
-        if camera is not None:
-            camera = camera.crop(left=-pl, top=-pt).resize(s)
-        _, o = self.encode_decode({"image": x, "camera": camera}, [])
-
-        def post(t):
-            t = F.interpolate(t, size=(Hp, Wp), mode="bilinear", align_corners=False)
-            return t[..., pt : Hp - pb, pl : Wp - pr]
-
-        points = post(o["points"])
-        K_pred = o["intrinsics"].clone()
-        K_pred[:, :2, :] /= s
-        K_pred[:, 0, 2] -= pl
-        K_pred[:, 1, 2] -= pt
-        return {"depth": points[:, 2:3], "points": points, "radius": points.square().sum(1, keepdim=True).sqrt(),
-                "confidence": post(o["confidence"]), "rays": post(o["rays"]), "intrinsics": K_pred}
-
-    def _infer_v1(self, rgbs, intrinsics=None):
-        if rgbs.ndim == 3:
-            rgbs = rgbs[None]
-        if intrinsics is not None and intrinsics.ndim == 2:
-            intrinsics = intrinsics[None]
-        self.calls.append(("infer", None if intrinsics is None else intrinsics.clone(), tuple(rgbs.shape[-2:])))
-        B, _, H, W = rgbs.shape
-        if rgbs.max() > 5 or rgbs.dtype == torch.uint8:
-            rgbs = rgbs.float() / 255
-        if rgbs.min() >= 0 and rgbs.max() <= 1:
-            rgbs = (rgbs - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-        Hc, Wc = self.image_shape
-        ratio = Hc / H if Wc / Hc > W / H else Wc / W
-        h, w = math.ceil(H * ratio - 0.5), math.ceil(W * ratio - 0.5)
-        pt, pl = (Hc - h) // 2, (Wc - w) // 2
-        x = F.interpolate(rgbs, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
-        x = F.pad(x, (pl, Wc - w - pl, pt, Hc - h - pt), value=0.0)
-        f = self.pixel_encoder(x)
-        logr, _, K_pred = self.pixel_decoder(f, (Hc, Wc))
-        if intrinsics is not None:
-            K_in = intrinsics.clone()
-            K_in[:, :2, :2] *= ratio
-            K_in[:, 0, 2] = K_in[:, 0, 2] * ratio + pl
-            K_in[:, 1, 2] = K_in[:, 1, 2] * ratio + pt
-        else:
-            K_in = K_pred
-        rays = _rays_from(K_in.float(), Hc, Wc)
-        z = (torch.exp(logr) * (K_in[:, 0, 0].float() / 500.0).view(-1, 1, 1, 1) * rays)[:, 2:3]
-        z = F.interpolate(z[..., pt : pt + h, pl : pl + w], size=(H, W), mode="bilinear", align_corners=False)
-        return {"depth": z, "intrinsics": K_pred, "points": z * rays.new_ones(1, 3, 1, 1)}
 
 
 # ------------------------------------------------------------------------------------------- helpers

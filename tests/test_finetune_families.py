@@ -13,7 +13,7 @@ import pytest
 import torch
 from conftest import SHARED_DATA, require_data
 from safetensors.torch import load_file
-from test_adapter_unidepth import FakeCamera
+from standins import FakeCamera
 from torch import nn
 
 from patchwrap.finetune import train
@@ -36,14 +36,14 @@ class TinyUserNet(nn.Module):
 
 FAMILIES = {
     # name: (factory, kwargs, adapter, options, patch size, loss kind chosen by "auto")
-    "newcrfs": ("test_adapter_camera_less:make_model", {"family": "newcrfs"}, "newcrfs", {}, (96, 160), "silog"),
-    "dpt": ("test_adapter_camera_less:make_model", {"family": "dpt"}, "dpt", {}, (96, 160), "silog"),
-    "depth_anything_v2": ("test_adapter_camera_less:make_model", {"family": "depth_anything_v2"}, "depth_anything_v2",
+    "newcrfs": ("standins:make_model", {"family": "newcrfs"}, "newcrfs", {}, (96, 160), "silog"),
+    "dpt": ("standins:make_model", {"family": "dpt"}, "dpt", {}, (96, 160), "silog"),
+    "depth_anything_v2": ("standins:make_model", {"family": "depth_anything_v2"}, "depth_anything_v2",
                           {}, (98, 168), "depth_anything"),
-    "metric3d": ("test_adapter_metric3d:StandInMetric3D", {}, "metric3d", {}, (112, 168), "canonical_l1"),
-    "unidepth": ("test_adapter_unidepth:StandInUniDepth", {}, "unidepth", {"pinhole": FakeCamera}, (98, 168),
+    "metric3d": ("standins:StandInMetric3D", {}, "metric3d", {}, (112, 168), "canonical_l1"),
+    "unidepth": ("standins:StandInUniDepth", {}, "unidepth", {"pinhole": FakeCamera}, (98, 168),
                  "scale_invariant"),
-    "hf": ("test_adapter_hf:make_dpt", {}, "hf", {}, (96, 160), "silog"),
+    "hf": ("standins:make_dpt", {}, "hf", {}, (96, 160), "silog"),
     "callable": ("test_finetune_families:TinyUserNet", {}, "callable", {}, (96, 160), "silog"),
 }
 

@@ -21,6 +21,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, make_patch, patch_valid_mask, plan_layout
+from patchwrap.extract import extract_patch_batch
 from patchwrap.geometry import homography_image_to_patch, rotation_toward
 from patchwrap.layout import PatchCamera
 
@@ -460,6 +461,97 @@ def test_valid_mask_and_fill_outside_the_image(name):
     dz = extract_depth(smooth_depth(), lay, sparse=False).depth
     assert torch.all(dz[~mask] == 0)
     assert (dz[mask] > 0).float().mean() > 0.999
+
+
+# ---------------------------------------------------------------------------------------------
+# half precision: sampled in float32, returned in the input dtype
+
+#: max |half - float32| over the value range: the input's rounding plus one rounding of the output
+HALF_TOL = {torch.float16: 1e-3, torch.bfloat16: 1e-2}
+#: relative rounding of one float16 / bfloat16 value (half an ulp)
+HALF_EPS = {torch.float16: 2.0 ** -11, torch.bfloat16: 2.0 ** -8}
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["float16", "bfloat16"])
+@pytest.mark.parametrize("name", ["default", "pad_warp", "pad_crop"])
+def test_half_precision_patches_match_float32(name, dtype, device):
+    """float16 / bfloat16 images: the float32 warp rounded once (half grids and CPU half grid_sample give
+    NaN and garbage), same valid mask and fill; crops stay slices of the half image."""
+    img, _ = kitti(0)
+    t = to_tensor(img).to(device)
+    lay = layout(name)
+    fill = (0.25, -1.0, 2.0)
+    ref = extract_patch_batch(t[None], [lay], fill=fill)
+    th = t.to(dtype)
+    out = extract_patch_batch(th[None], [lay], fill=fill)
+    assert out.patches.dtype == dtype and out.patches.device == t.device and out.patches.shape == ref.patches.shape
+    assert torch.isfinite(out.patches).all()
+    assert torch.equal(out.valid, ref.valid) and torch.equal(out.valid.cpu(), patch_valid_mask(lay))
+    value_range = float(t.max() - t.min())
+    err = (out.patches.float() - ref.patches).abs().max().item()
+    assert err <= HALF_TOL[dtype] * value_range, f"{dtype} patches differ from float32 by {err:.3g}"
+    # exactly: float32 sampling of the rounded image, then one rounding
+    assert torch.equal(out.patches, extract_patch_batch(th.float()[None], [lay], fill=fill).patches.to(dtype))
+    fill_h = torch.as_tensor(fill, dtype=dtype, device=t.device)
+    outside = ~out.valid
+    assert outside.any() == (lay.padding > 0)
+    for c in range(3):
+        assert torch.all(out.patches[:, c][outside] == fill_h[c])
+    if lay.method == "crop":
+        for i, p in enumerate(lay):
+            (ys, xs), (pys, pxs) = _crop_slices(p, img.shape[:2])
+            assert torch.equal(out.patches[i][:, pys, pxs], th[:, ys, xs])
+
+
+def _crop_slices(p: PatchCamera, image_size: tuple[int, int]) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
+    """Image and patch slices of a crop patch that overlap the image."""
+    H_img, W_img = image_size
+    (x0, y0), (h, w) = p.crop_offset, p.size
+    xa, xb, ya, yb = max(x0, 0), min(x0 + w, W_img), max(y0, 0), min(y0 + h, H_img)
+    return (slice(ya, yb), slice(xa, xb)), (slice(ya - y0, yb - y0), slice(xa - x0, xb - x0))
+
+
+def test_uint8_warp_is_the_rounded_float32_warp():
+    img, _ = kitti(0)
+    t8 = torch.from_numpy((img * 255).round().astype(np.uint8)).permute(2, 0, 1).contiguous()
+    lay = layout("pad_warp")
+    p8 = extract_patches(t8, lay, fill=7.0)
+    assert p8.dtype == torch.uint8
+    assert torch.equal(p8, extract_patches(t8.float(), lay, fill=7.0).round().clamp(0, 255).to(torch.uint8))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["float16", "bfloat16"])
+@pytest.mark.parametrize("sparse", [False, True], ids=["dense", "sparse"])
+@pytest.mark.parametrize("name", ["default", "crop"])
+def test_half_precision_depth_matches_float32(name, sparse, dtype, device):
+    """Half depth maps: computed in float64 like float32 ones, rounded once into the input dtype."""
+    z = smooth_depth().to(device)
+    if sparse:
+        keep = torch.from_numpy(np.random.default_rng(0).random(tuple(z.shape)) < 0.05).to(device)
+        z = torch.where(keep, z, torch.zeros_like(z))
+    zh = z.to(dtype)
+    lay = layout(name)
+    ref = extract_depth(zh.float(), lay, sparse=sparse)
+    out = extract_depth(zh, lay, sparse=sparse)
+    assert out.depth.dtype == dtype and out.depth.device == z.device
+    assert torch.isfinite(out.depth).all()
+    ok = ref.depth > 0
+    assert ok.float().mean() > (0.02 if sparse else 0.95)
+    assert torch.equal(out.depth > 0, ok)
+    assert torch.equal(out.kept, ref.kept) and torch.equal(out.collided, ref.collided)
+    rel = ((out.depth.double() - ref.depth.double()).abs() / ref.depth.double())[ok].max().item()
+    assert rel <= HALF_EPS[dtype] * (1 + 1e-6), f"{dtype} depth differs from float32 by {rel:.3g} (relative)"
+    if lay.method == "crop" and not sparse:
+        for i, p in enumerate(lay):
+            (ys, xs), (pys, pxs) = _crop_slices(p, tuple(z.shape))
+            assert torch.equal(out.depth[i][pys, pxs], zh[ys, xs])
+    # and against the float32 map itself: the input's rounding on top
+    rel32 = ((out.depth.double() - extract_depth(z, lay, sparse=sparse).depth.double()).abs()
+             / ref.depth.double())[ok].max().item()
+    assert rel32 <= HALF_TOL[dtype]
 
 
 def test_fill_must_match_channels():

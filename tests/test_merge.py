@@ -213,11 +213,12 @@ def test_far_edges_where_gaussian_underflows_merge_finite_and_exact(size):
     np.testing.assert_allclose(got[ok], ref.mean[ok], rtol=2e-5)
 
 
-def test_float16_patch_depths_merge_in_float32():
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["float16", "bfloat16"])
+def test_half_patch_depths_merge_in_float32(dtype):
     lay = _kitti_layout()
     z32 = torch.from_numpy(_plane_oracle(lay, 10.0).astype(np.float32))
     z32 = z32 * torch.linspace(0.5, 3.0, z32.shape[-1])  # depths 5-30 m, varying along the patch
-    z16 = z32.half()
+    z16 = z32.to(dtype)
     m16 = _merge(z16, lay)
     m_up = _merge(z16.float(), lay)
     m32 = _merge(z32, lay)
@@ -227,11 +228,11 @@ def test_float16_patch_depths_merge_in_float32():
     # same as merging the upcast input in float32 ...
     np.testing.assert_allclose(m16.depth.numpy(), m_up.depth.numpy(), rtol=1e-6, atol=0)
     np.testing.assert_allclose(m16.spread.numpy(), m_up.spread.numpy(), rtol=1e-4, atol=1e-5)
-    # ... and within float16 input rounding (2^-11) of the float32 merge
+    # ... and within the input's rounding (float16 2^-11, bfloat16 2^-8) of the float32 merge
     v = m32.valid
     rel = (m16.depth[v] / m32.depth[v] - 1).abs()
-    assert float(rel.max()) <= 2.0 ** -11 + 1e-6
-    assert float(rel.max()) > 0  # the float16 input really was coarser
+    assert float(rel.max()) <= {torch.float16: 2.0 ** -11, torch.bfloat16: 2.0 ** -8}[dtype] + 1e-6
+    assert float(rel.max()) > 0  # the half input really was coarser
 
 
 @pytest.mark.parametrize("variant", ["default", "focal", "paper"])

@@ -199,3 +199,12 @@ def test_the_installed_wheel_imports_and_runs_the_demo_outside_the_checkout(whee
                           capture_output=True, text=True, env=env, cwd=work)
     assert demo.returncode == 0, demo.stderr[-2000:]
     assert (work / "demo" / "report.md").is_file() and (work / "demo" / "figure_000.png").is_file()
+
+
+def test_tests_share_stand_ins_through_a_helper_module_not_each_other():
+    bad = [f"{p.name}:{line} imports {name}" for p in (ROOT / "tests").glob("test_*.py")
+           for name, line in imports_of("tests.x", p, top_level_only=False)
+           if name.split(".")[0].startswith("test_") or name.startswith("tests.test_")]
+    specs = [f"{p.name}: {m.group(0)}" for p in (ROOT / "tests").glob("test_*.py")
+             for m in re.finditer(r"[\"'](test_\w+):", p.read_text()) if m.group(1) != p.stem]
+    assert not bad and not specs, bad + specs

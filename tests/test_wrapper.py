@@ -155,10 +155,56 @@ def test_full_method_pads_to_stride_and_crops_back():
     assert pred.valid.all() and torch.allclose(pred.depth, torch.full(SIZE, 4.0))
 
 
+def _float64_merge(patch_depths: np.ndarray, layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """DESIGN.md "Merge" in float64 numpy, independent of patchwrap.merge: depth, valid, spread (H, W)."""
+    H_img, W_img = layout.image_size
+    h, w = layout.patch_size
+    xs, ys = np.meshgrid(np.arange(W_img, dtype=np.float64), np.arange(H_img, dtype=np.float64))
+    pts = np.stack([xs, ys, np.ones_like(xs)], -1)
+    lws, zs = [], []
+    for d, p in zip(patch_depths, layout.patches):
+        q = pts @ p.H.T
+        r_z = q[..., 2]
+        u, v = q[..., 0] / r_z, q[..., 1] / r_z
+        ok = (r_z > 0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+        zp = d[np.clip(np.floor(v + 0.5), 0, h - 1).astype(int), np.clip(np.floor(u + 0.5), 0, w - 1).astype(int)]
+        ok &= zp > 0
+        lws.append(np.where(ok, -((u - (w - 1) / 2) ** 2 + (v - (h - 1) / 2) ** 2) / (w + h), -np.inf))
+        zs.append(np.where(ok, zp / r_z, 0.0))
+    lw, z = np.stack(lws), np.stack(zs)
+    valid = np.isfinite(lw).any(0)
+    e = np.exp(lw - np.where(valid, lw.max(0), 0.0))
+    s0 = np.where(valid, e.sum(0), 1.0)
+    mean = (e * z).sum(0) / s0
+    spread = np.sqrt(np.clip((e * (z - mean) ** 2).sum(0) / s0, 0, None))
+    return np.where(valid, mean, 0.0), valid, spread
+
+
 def test_bfloat16_autocast_merges_in_float32():
+    """The model runs under bfloat16 autocast (its depths are bfloat16 values, 0.125 m apart near 30 m), but
+    the merge accumulates in float32: it matches a float64 merge of the same patch depths to ~1e-6 m, where
+    a bfloat16 merge (z'/r_z, weights and sums rounded to 8 bits) is off by several centimetres."""
+    torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Conv2d(3, 1, 3, padding=1), torch.nn.Softplus())
-    pred = PatchWrapper(lambda x: net(x) + 1.0, patch_size=(96, 144), dtype=torch.bfloat16).predict(torch.rand(3, *SIZE), K)
-    assert pred.depth.dtype == torch.float32
+    seen = []
+
+    def model(x):
+        d = net(x) + 30.07
+        seen.append(d.detach())
+        return d
+
+    pred = PatchWrapper(model, patch_size=(96, 144), dtype=torch.bfloat16).predict(torch.rand(3, *SIZE), K)
+    assert pred.depth.dtype == torch.float32 and pred.spread.dtype == torch.float32
+    assert all(d.dtype == torch.bfloat16 for d in seen)  # autocast really ran the model in bfloat16
+    patch_depths = torch.cat(seen)[:, 0].double().numpy()
+    assert patch_depths.shape[0] == len(pred.layout) >= 3
+    depth, valid, spread = _float64_merge(patch_depths, pred.layout)
+    np.testing.assert_array_equal(pred.valid.numpy(), valid)
+    assert valid.mean() > 0.8 and int(pred.coverage.max()) >= 2
+    err = np.abs(pred.depth.double().numpy() - depth)[valid].max()
+    assert err < 1e-4, f"merged depth is {err:.3g} m off a float64 merge: not a float32 accumulation"
+    spread_err = np.abs(pred.spread.double().numpy() - spread)[valid].max()
+    assert spread_err < 2e-3, f"spread is {spread_err:.3g} m off a float64 merge"
 
 
 # ---- bad input: ValueError / TypeError naming the argument ------------------------------------
