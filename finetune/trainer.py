@@ -14,6 +14,16 @@ best validation epoch), ``model.safetensors`` (final weights), ``metrics.csv`` (
 ``train_log.csv`` (every ``log_every`` steps), ``config.json`` (the config and the resolved patch
 size and focal), ``summary.json``; TensorBoard events when ``tensorboard`` is installed. Weights files
 hold the family model's own state dict: ``adapter.load_checkpoint(path)`` reads them.
+
+The loss stays on the device: it is read (one host sync) only at the steps ``train_log.csv`` logs (the
+first, every ``log_every``-th, the last) and at the end of an epoch or a checkpoint; under DDP each step
+also brings the processes' count of micro-batches with a valid pixel to the host, since it decides whether
+the step is taken. A step's loss is the mean of its micro-batch losses over the micro-batches with a
+valid pixel, of all processes. A ``train_log.csv`` row holds its step's loss, ``grad_norm`` (only with
+``clip_grad_norm``: the norm before clipping) and ``seconds`` (the mean time of the steps since the
+previous row); ``metrics.csv``'s ``train_loss`` is the mean step loss of the epoch, and
+``val_dropped_pixels`` counts the patch pixels validation masked because the model returned non-finite or
+non-positive depth there.
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ import json
 import math
 import os
 import random
+import re
 import shutil
 import time
 import warnings
@@ -46,7 +57,7 @@ from patchwrap.layout import plan_layout
 from patchwrap.model_input import plan_model_input
 from patchwrap.registry import get_adapter, import_object
 
-from .config import ConfigError, DatasetConfig, TrainConfig, load_config
+from .config import ConfigError, DatasetConfig, OptimizerConfig, TrainConfig, load_config
 from .data import PatchDataset
 from .forward import TrainForward, TrainingLoss, build_loss
 from .losses import NoValidPixelsError
@@ -140,11 +151,11 @@ class _Dist:
         if self.world > 1:
             dist.barrier()
 
-    def all_sum(self, values: Sequence[float], device: torch.device) -> list[float]:
-        t = torch.tensor(list(values), dtype=torch.float64, device=device)
+    def all_sum(self, t: torch.Tensor) -> torch.Tensor:
+        """``t`` summed over the processes, in place, on its device."""
         if self.world > 1:
             dist.all_reduce(t)
-        return t.tolist()
+        return t
 
 
 def _init_distributed(device_option: Optional[str]) -> tuple[_Dist, torch.device]:
@@ -302,7 +313,25 @@ def _set_train_mode(module: TrainForward, freeze_norm: bool, freeze_encoder: boo
             m.eval()
 
 
+_MASKED = re.compile(r"masking (\d+) patch pixels where the model returned non-finite or non-positive depth")
+
+
+def _pass_on_warnings(caught: Sequence[warnings.WarningMessage]) -> int:
+    """Re-emits every caught warning but PatchWrapper's masking ones; returns the pixels those masked in all."""
+    dropped = 0
+    for w in caught:
+        masked = _MASKED.fullmatch(str(w.message)) if issubclass(w.category, RuntimeWarning) else None
+        if masked:
+            dropped += int(masked.group(1))
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
+    return dropped
+
+
 def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, device: torch.device) -> dict[str, float]:
+    """``PatchWrapper``'s metrics over the validation set (``patchwrap.evals.metrics.aggregate``) plus
+    ``dropped_pixels``: the patch pixels it masked because the model returned non-finite or non-positive depth
+    there, summed over the images and reported in one RuntimeWarning. Every other warning is passed on."""
     from patchwrap.evals.metrics import aggregate, depth_metrics
     from patchwrap.wrapper import PatchWrapper
 
@@ -315,17 +344,24 @@ def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, dev
     if method == "warp" and focal is not None and adapter.constraints.render_focal is None:
         opts["focal"] = focal
     dtype = {"bf16": "bfloat16", "fp16": "float16"}.get(cfg.precision)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a crop wrapper's focal warning, once per image
-        wrapper = PatchWrapper(adapter, dtype=dtype, invalid_depth="mask", **opts)
-        rows = []
-        n = len(dataset) if v.max_images is None else min(v.max_images, len(dataset))
-        for i in range(n):
-            item = dataset[i]
-            pred = wrapper.predict(item["image"], item["K"])
-            rows.append(depth_metrics(pred.depth, item["depth"], pred.valid, min_depth=v.min_depth,
-                                      max_depth=v.max_depth, crop=v.crop))
-    return aggregate(rows)
+    caught: list[warnings.WarningMessage] = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.filterwarnings("always", message=_MASKED.pattern, category=RuntimeWarning)
+            wrapper = PatchWrapper(adapter, dtype=dtype, invalid_depth="mask", **opts)
+            rows = []
+            n = len(dataset) if v.max_images is None else min(v.max_images, len(dataset))
+            for i in range(n):
+                item = dataset[i]
+                pred = wrapper.predict(item["image"], item["K"])
+                rows.append(depth_metrics(pred.depth, item["depth"], pred.valid, min_depth=v.min_depth,
+                                          max_depth=v.max_depth, crop=v.crop))
+    finally:
+        dropped = _pass_on_warnings(caught)
+    if dropped:
+        warnings.warn(f"validation dropped {dropped} patch pixels with non-finite or non-positive depth",
+                      RuntimeWarning, stacklevel=2)
+    return {**aggregate(rows), "dropped_pixels": dropped}
 
 
 def _mark_training_focal(model: Any, focal: Optional[float]) -> None:
@@ -334,6 +370,366 @@ def _mark_training_focal(model: Any, focal: Optional[float]) -> None:
     if focal is not None and isinstance(buf, torch.Tensor) and buf.numel() == 1 and buf.dtype.is_floating_point:
         with torch.no_grad():
             buf.fill_(float(focal))
+
+
+def _trainable_adapter(cfg: TrainConfig, device: torch.device) -> DepthAdapter:
+    """``build_adapter``'s adapter, its model (a ``torch.nn.Module``) on ``device``."""
+    adapter = build_adapter(cfg)
+    if not isinstance(adapter.model, nn.Module):
+        raise ConfigError(f"model.factory {cfg.model.factory!r} built a {type(adapter.model).__name__}, not a "
+                          "torch.nn.Module: there are no parameters to train")
+    adapter.model.to(device)
+    return adapter
+
+
+def _training_patches(cfg: TrainConfig, adapter: DepthAdapter, train_set: Sequence[dict[str, Any]]
+                      ) -> tuple[PatchDataset, tuple[int, int], Optional[float]]:
+    """The training patches as ``cfg.patches`` says, their size (the image's for method ``full``) and focal."""
+    size, focal = _resolve_patches(cfg, adapter, train_set)
+    p = cfg.patches
+    patches = PatchDataset(train_set, method=p.method, patch_size=size, focal=focal, patches_per_image=p.patches_per_image,
+                           padding=p.padding, rotation=p.rotation, augment=p.augment, flip_probability=p.flip_probability,
+                           max_roll_deg=p.max_roll_deg, jitter=p.jitter, fill=adapter.constraints.pad_value, seed=cfg.seed)
+    if size is None:
+        h, w = np.asarray(train_set[0]["image"]).shape[:2]
+        size = (int(h), int(w))
+    return patches, size, focal
+
+
+def _build_optimizer(adapter: DepthAdapter, o: OptimizerConfig) -> torch.optim.Optimizer:
+    """Adam, AdamW or SGD over an encoder group (``lr_encoder``; none when frozen) and a decoder group."""
+    enc, dec = adapter.encoder_parameters(), adapter.decoder_parameters()
+    if o.freeze_encoder:
+        for q in enc:
+            q.requires_grad_(False)
+    groups = [{"params": [q for q in dec if q.requires_grad], "lr": o.lr_decoder, "name": "decoder"}]
+    if enc and not o.freeze_encoder:
+        groups.insert(0, {"params": enc, "lr": o.lr_encoder, "name": "encoder"})
+    if not any(g["params"] for g in groups):
+        raise ConfigError("the model has no trainable parameter (check model.encoder_prefixes and "
+                          "optimizer.freeze_encoder)")
+    if o.name == "sgd":
+        return torch.optim.SGD(groups, momentum=o.momentum, weight_decay=o.weight_decay)
+    opt_cls = torch.optim.AdamW if o.name == "adamw" else torch.optim.Adam
+    return opt_cls(groups, betas=o.betas, eps=o.eps, weight_decay=o.weight_decay)
+
+
+def _count_steps(cfg: TrainConfig, per_process: int, n_patches: int, n_images: int, world: int) -> tuple[int, int]:
+    """(optimiser steps per epoch, optimiser steps of the run) when each process sees ``per_process`` patches an epoch."""
+    steps_per_epoch = per_process // cfg.batch_size // cfg.accumulate
+    if steps_per_epoch < 1:
+        raise ConfigError(f"an epoch has {n_patches} patches ({n_images} images x {cfg.patches.patches_per_image}) for "
+                          f"{world} process(es): fewer than batch_size x accumulate = "
+                          f"{cfg.batch_size * cfg.accumulate}; raise patches.patches_per_image or lower batch_size")
+    total_steps = min(v for v in (cfg.steps, None if cfg.epochs is None else cfg.epochs * steps_per_epoch) if v is not None)
+    return steps_per_epoch, total_steps
+
+
+def _build_schedule(cfg: TrainConfig, optimizer: torch.optim.Optimizer, total_steps: int, steps_per_epoch: int,
+                    device: torch.device) -> tuple[torch.optim.lr_scheduler.LambdaLR, torch.amp.GradScaler]:
+    """The learning-rate schedule (a factor per optimiser step) and the loss scaler (active under fp16 only)."""
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(cfg.schedule, total_steps, steps_per_epoch))
+    if cfg.precision == "fp16" and device.type != "cuda":
+        raise ConfigError("precision 'fp16' needs a CUDA device; use 'bf16' on CPU")
+    return scheduler, torch.amp.GradScaler(device.type, enabled=cfg.precision == "fp16")
+
+
+def _new_progress() -> dict[str, Any]:
+    """The progress of a run that has not taken a step (saved in every checkpoint, with ``epoch_loss``)."""
+    return {"step": 0, "epoch": 0, "micro_in_epoch": 0, "skipped": 0, "log": [], "metrics": [], "best": None,
+            "step_seconds": [0.0, 0]}
+
+
+def _load_checkpoint(folder: Path, adapter: DepthAdapter, optimizer: torch.optim.Optimizer,
+                     scheduler: torch.optim.lr_scheduler.LambdaLR, scaler: torch.amp.GradScaler,
+                     device: torch.device) -> dict[str, Any]:
+    """Loads a checkpoint's weights and its optimiser, schedule, loss scaler and RNG states; returns its progress."""
+    from safetensors.torch import load_model
+
+    load_model(adapter.model, str(folder / "model.safetensors"), device=str(device))
+    saved = torch.load(folder / "training_state.pt", map_location="cpu", weights_only=True)
+    optimizer.load_state_dict(saved["optimizer"])
+    scheduler.load_state_dict(saved["scheduler"])
+    scaler.load_state_dict(saved["scaler"])
+    _set_rng_state(saved["rng"])
+    return saved["progress"]
+
+
+class _LossAccumulator:
+    """The training loss summed on the device, so that no step waits for the device to read it.
+
+    ``add`` takes a micro-batch's loss. ``close_step`` sums the step's over the processes and returns the
+    step's loss on the device: the mean of its micro-batch losses (the batches with a valid pixel, all
+    processes), or None when there was none; it adds that loss to the epoch. ``epoch_mean`` reads the mean
+    step loss of the epoch. The sums are float64, as the host's Python floats were (float32 on MPS).
+    """
+
+    def __init__(self, d: _Dist, device: torch.device, epoch_sum: float = 0.0, epoch_steps: int = 0) -> None:
+        self.d, self.device = d, device
+        self.dtype = torch.float32 if device.type == "mps" else torch.float64
+        self.epoch_sum = torch.tensor(float(epoch_sum), dtype=self.dtype, device=device)
+        self.epoch_steps = int(epoch_steps)
+        self._start_step()
+
+    def _start_step(self) -> None:
+        self.step_sum = torch.zeros((), dtype=self.dtype, device=self.device)
+        self.step_count = 0
+
+    def add(self, loss: torch.Tensor) -> None:
+        """Adds a micro-batch's loss to the step, on the device."""
+        self.step_sum = self.step_sum + loss.detach().to(self.dtype)
+        self.step_count += 1
+
+    def close_step(self) -> Optional[torch.Tensor]:
+        """The step's loss on the device (None when no micro-batch counted), added to the epoch."""
+        total, count = self.step_sum, self.step_count
+        if self.d.world > 1:  # whether any process had a valid batch decides the step: the count comes to the host
+            both = self.d.all_sum(torch.stack([total, torch.tensor(float(count), dtype=self.dtype, device=self.device)]))
+            total, count = both[0], int(both[1].item())
+        self._start_step()
+        if count == 0:
+            return None
+        step_loss = total / count
+        self.epoch_sum = self.epoch_sum + step_loss
+        self.epoch_steps += 1
+        return step_loss
+
+    def epoch_totals(self) -> list[Any]:
+        """[sum of the epoch's step losses, its steps] on the host (a checkpoint's ``epoch_loss``)."""
+        return [float(self.epoch_sum), self.epoch_steps]
+
+    def epoch_mean(self) -> float:
+        """The mean step loss of the epoch so far, on the host."""
+        return float(self.epoch_sum) / max(1, self.epoch_steps)
+
+    def start_epoch(self) -> None:
+        """Starts a new epoch's sums."""
+        self.epoch_sum = torch.zeros((), dtype=self.dtype, device=self.device)
+        self.epoch_steps = 0
+
+
+@dataclasses.dataclass
+class _Run:
+    """What the steps of one run share: the config and process, the model and its optimisation, the progress."""
+
+    cfg: TrainConfig
+    d: _Dist
+    device: torch.device
+    out: Path
+    adapter: DepthAdapter
+    module: TrainForward
+    net: nn.Module
+    loss_fn: TrainingLoss
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler
+    losses: _LossAccumulator
+    state: dict[str, Any]
+    metadata: dict[str, str]
+    size: tuple[int, int]
+    focal: Optional[float]
+    total_steps: int
+    steps_per_epoch: int
+    writer: Any
+    bar: Any
+    ddp_checks: list[list[float]] = dataclasses.field(default_factory=list)
+    window: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0])
+
+
+def _learning_rates(optimizer: torch.optim.Optimizer) -> dict[str, float]:
+    """``lr_<group name>`` of each parameter group, as logged."""
+    return {f"lr_{g.get('name', i)}": g["lr"] for i, g in enumerate(optimizer.param_groups)}
+
+
+def _micro_batch_loss(run: _Run, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """One micro-batch's loss (forward under autocast, loss in float32), added to the step's sum; a batch
+    without a valid pixel is counted as skipped and gives a zero loss that keeps every process's backward
+    (and DDP) in step."""
+    device = run.device
+    images, K = batch["image"].to(device, non_blocking=True), batch["K"].to(device, non_blocking=True)
+    target = batch["depth"].to(device, non_blocking=True)
+    mask = batch["valid"].to(device, non_blocking=True)
+    amp_dtype = _AMP[run.cfg.precision]
+    with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+        outputs = run.net(images, K)
+    outputs = {k: (v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v) for k, v in outputs.items()}
+    try:
+        loss = run.loss_fn(outputs, target, mask)
+    except NoValidPixelsError:
+        run.state["skipped"] += 1
+        return outputs["depth"].sum() * 0.0
+    run.losses.add(loss)
+    return loss
+
+
+def _train_step(run: _Run, micro_batches: Iterator[dict[str, torch.Tensor]]
+                ) -> Optional[tuple[torch.Tensor, Optional[torch.Tensor]]]:
+    """One optimiser step over ``accumulate`` micro-batches: forward, loss and scaled backward of each (DDP
+    reduces the gradients at the last), then clipping, the optimiser and the schedule. Returns the step's
+    loss and gradient norm (None without clipping) on the device, or None, with no step taken, when no
+    micro-batch of any process had a valid pixel."""
+    cfg, d = run.cfg, run.d
+    for i, batch in enumerate(micro_batches):
+        run.state["micro_in_epoch"] += 1
+        last_micro = i + 1 == cfg.accumulate
+        with run.net.no_sync() if d.world > 1 and not last_micro else nullcontext():
+            loss = _micro_batch_loss(run, batch)
+            run.scaler.scale(loss / cfg.accumulate).backward()
+    step_loss = run.losses.close_step()
+    if step_loss is None:
+        run.optimizer.zero_grad(set_to_none=True)
+        return None
+    grad_norm = None
+    if cfg.clip_grad_norm is not None:
+        run.scaler.unscale_(run.optimizer)
+        grad_norm = torch.nn.utils.clip_grad_norm_(run.module.parameters(), cfg.clip_grad_norm)
+    run.scaler.step(run.optimizer)
+    run.scaler.update()
+    run.scheduler.step()
+    run.optimizer.zero_grad(set_to_none=True)
+    run.state["step"] += 1
+    return step_loss, grad_norm
+
+
+def _read_step(step_loss: torch.Tensor, grad_norm: Optional[torch.Tensor]) -> tuple[float, Optional[float]]:
+    """The step's loss and gradient norm on the host: one sync with the device."""
+    if grad_norm is None:
+        return step_loss.item(), None
+    loss, norm = torch.stack([step_loss, grad_norm.to(step_loss.dtype)]).tolist()
+    return loss, norm
+
+
+def _record_step(run: _Run, epoch: int, step_loss: torch.Tensor, grad_norm: Optional[torch.Tensor],
+                 started: float) -> None:
+    """Times the step just taken; the first, every ``log_every``-th and the last step also read its loss (and
+    gradient norm) from the device for a train_log.csv row, TensorBoard and the progress bar.
+
+    A row's ``loss`` is that step's loss (see ``_LossAccumulator``), ``grad_norm`` (with clipping only) its
+    gradient norm before clipping, ``seconds`` the mean time of the steps since the previous row.
+    """
+    state = run.state
+    step = state["step"]
+    logged = step % run.cfg.log_every == 0 or step == 1 or step == run.total_steps
+    values = _read_step(step_loss, grad_norm) if logged else None
+    seconds = time.perf_counter() - started
+    state["step_seconds"][0] += seconds
+    state["step_seconds"][1] += 1
+    run.window[0] += seconds
+    run.window[1] += 1
+    if values is not None:
+        loss, norm = values
+        row = {"step": step, "epoch": epoch, "loss": loss, **_learning_rates(run.optimizer),
+               **({} if norm is None else {"grad_norm": norm}), "seconds": run.window[0] / run.window[1]}
+        state["log"].append(row)
+        run.window = [0.0, 0]
+        if run.writer is not None:
+            run.writer.add_scalar("train/loss", loss, step)
+        run.bar.set_postfix(loss=f"{loss:.4f}", lr=f"{run.optimizer.param_groups[-1]['lr']:.2e}")
+    run.bar.update(1)
+
+
+def _write_checkpoint(run: _Run) -> None:
+    """Rank 0 writes ``checkpoints/step_XXXXXXXX`` (weights; optimiser, schedule, loss scaler, RNG states and
+    progress) and train_log.csv; every process waits for it."""
+    if run.d.main:
+        progress = {**run.state, "epoch_loss": run.losses.epoch_totals()}
+        full = {"optimizer": run.optimizer.state_dict(), "scheduler": run.scheduler.state_dict(),
+                "scaler": run.scaler.state_dict(), "rng": _rng_state(), "progress": progress}
+        _save_checkpoint(run.out, run.state["step"], run.adapter.model, full, run.metadata, run.cfg.keep_checkpoints)
+        _write_csv(run.out / "train_log.csv", run.state["log"])
+    run.d.barrier()
+
+
+def _train_epoch(run: _Run, patches: PatchDataset, sampler: torch.utils.data.DistributedSampler) -> None:
+    """The optimiser steps left in the current epoch (after a resumed checkpoint, those after it), up to the
+    run's last step, with a checkpoint every ``checkpoint_every`` steps within the epoch."""
+    cfg, state = run.cfg, run.state
+    epoch = state["epoch"]
+    sampler.set_epoch(epoch)
+    patches.set_epoch(epoch)
+    loader = torch.utils.data.DataLoader(
+        patches, batch_size=cfg.batch_size, sampler=_SkipSampler(sampler, state["micro_in_epoch"] * cfg.batch_size),
+        num_workers=cfg.num_workers, drop_last=True, generator=torch.Generator().manual_seed(cfg.seed + epoch),
+        pin_memory=run.device.type == "cuda")
+    _set_train_mode(run.module, cfg.optimizer.freeze_norm, cfg.optimizer.freeze_encoder)
+    run.optimizer.zero_grad(set_to_none=True)
+    micro_per_epoch = run.steps_per_epoch * cfg.accumulate
+    batches = iter(loader)
+    started = time.perf_counter()
+    for _ in range((micro_per_epoch - state["micro_in_epoch"]) // cfg.accumulate):
+        taken = _train_step(run, islice(batches, cfg.accumulate))
+        if taken is None:
+            continue
+        _record_step(run, epoch, *taken, started)
+        started = time.perf_counter()
+        if state["step"] >= run.total_steps or state["micro_in_epoch"] >= micro_per_epoch:
+            break
+        if cfg.checkpoint_every and state["step"] % cfg.checkpoint_every == 0:
+            if run.d.world > 1:
+                run.ddp_checks.append(_parameter_checksums(run.module, run.d, run.device))
+            _write_checkpoint(run)
+
+
+def _keep_best(run: _Run, epoch: int, metrics: dict[str, float]) -> None:
+    """Records the validation as the best so far, with ``best.safetensors`` and ``best.json``, when its metric is."""
+    name = run.cfg.validation.metric
+    value, best = metrics[name], run.state["best"]
+    better = best is None or (not math.isnan(value) and (
+        value < best["value"] if name in _LOWER_IS_BETTER else value > best["value"]))
+    if better:
+        run.state["best"] = {"epoch": epoch, "step": run.state["step"], "metric": name, "value": value,
+                             "metrics": metrics}
+        _save_weights(run.out / "best.safetensors", run.adapter.model, run.metadata)
+        write_json(run.out / "best.json", run.state["best"])
+
+
+def _end_epoch(run: _Run, val_set: Optional[Sequence[dict[str, Any]]]) -> None:
+    """The epoch's metrics.csv row (mean step loss; validation when due, rank 0), then the epoch's checkpoint."""
+    cfg, state, d = run.cfg, run.state, run.d
+    epoch = state["epoch"]
+    row: dict[str, Any] = {"epoch": epoch, "step": state["step"], "train_loss": run.losses.epoch_mean(),
+                           "skipped_batches": state["skipped"], **_learning_rates(run.optimizer)}
+    last = state["step"] >= run.total_steps
+    if val_set is not None and (last or (epoch + 1) % cfg.validation.every_epochs == 0):
+        if d.main:
+            metrics = _validate(run.adapter, val_set, cfg, run.size, run.focal, run.device)
+            row.update({f"val_{k}": v for k, v in metrics.items()})
+            _keep_best(run, epoch, metrics)
+            if run.writer is not None:
+                for k, v in metrics.items():
+                    run.writer.add_scalar(f"val/{k}", v, state["step"])
+            run.bar.write(f"epoch {epoch}: train loss {row['train_loss']:.4f}, val {cfg.validation.metric} "
+                          f"{metrics[cfg.validation.metric]:.4f}")
+        _set_train_mode(run.module, cfg.optimizer.freeze_norm, cfg.optimizer.freeze_encoder)
+        d.barrier()
+    state["metrics"].append(row)
+    if d.main:
+        _write_csv(run.out / "metrics.csv", state["metrics"])
+    state["epoch"] += 1
+    state["micro_in_epoch"] = 0
+    run.losses.start_epoch()
+    if d.world > 1:
+        run.ddp_checks.append(_parameter_checksums(run.module, d, run.device))
+    _write_checkpoint(run)
+
+
+def _finish(run: _Run) -> Path:
+    """Writes the final weights, train_log.csv and summary.json (rank 0); returns the best weights, else the final."""
+    state, out = run.state, run.out
+    final = out / "model.safetensors"
+    if run.d.main:
+        _save_weights(final, run.adapter.model, run.metadata)
+        _write_csv(out / "train_log.csv", state["log"])
+        log = state["log"]
+        write_json(out / "summary.json", {
+            "steps": state["step"], "epochs": state["epoch"], "processes": run.d.world,
+            "seconds_per_step": state["step_seconds"][0] / max(1, state["step_seconds"][1]),
+            "first_loss": log[0]["loss"] if log else None, "last_loss": log[-1]["loss"] if log else None,
+            "skipped_batches": state["skipped"], "best": state["best"],
+            "rank_parameter_checksums": run.ddp_checks})
+    run.d.barrier()
+    best = out / "best.safetensors"
+    return best if best.is_file() else final
 
 
 def train(config: Union[str, Path, dict[str, Any], TrainConfig], *, resume: bool = False) -> Path:
@@ -364,230 +760,59 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
     np.random.seed(cfg.seed % 2**32)
     random.seed(cfg.seed)
 
-    adapter = build_adapter(cfg)
-    if not isinstance(adapter.model, nn.Module):
-        raise ConfigError(f"model.factory {cfg.model.factory!r} built a {type(adapter.model).__name__}, not a "
-                          "torch.nn.Module: there are no parameters to train")
-    adapter.model.to(device)
+    adapter = _trainable_adapter(cfg, device)
     train_set = build_dataset(cfg.data.train)
     val_set = build_dataset(cfg.data.val) if cfg.data.val is not None else None
-    size, focal = _resolve_patches(cfg, adapter, train_set)
-    p = cfg.patches
-    patches = PatchDataset(train_set, method=p.method, patch_size=size, focal=focal, patches_per_image=p.patches_per_image,
-                           padding=p.padding, rotation=p.rotation, augment=p.augment, flip_probability=p.flip_probability,
-                           max_roll_deg=p.max_roll_deg, jitter=p.jitter, fill=adapter.constraints.pad_value, seed=cfg.seed)
-    if size is None:
-        size = tuple(np.asarray(train_set[0]["image"]).shape[:2])
-    transform = plan_model_input(tuple(size), adapter.constraints)
+    patches, size, focal = _training_patches(cfg, adapter, train_set)
+    transform = plan_model_input(size, adapter.constraints)
     loss_fn = build_loss(cfg.loss, adapter)
     # the focal the patches are seen at (crop and full: the image's; warp without focal: each image's fy)
     _mark_training_focal(adapter.model, focal if focal is not None else Intrinsics.from_matrix(train_set[0]["K"]).fy)
 
-    o = cfg.optimizer
-    enc, dec = adapter.encoder_parameters(), adapter.decoder_parameters()
-    if o.freeze_encoder:
-        for q in enc:
-            q.requires_grad_(False)
-    groups = [{"params": [q for q in dec if q.requires_grad], "lr": o.lr_decoder, "name": "decoder"}]
-    if enc and not o.freeze_encoder:
-        groups.insert(0, {"params": enc, "lr": o.lr_encoder, "name": "encoder"})
-    if not any(g["params"] for g in groups):
-        raise ConfigError("the model has no trainable parameter (check model.encoder_prefixes and "
-                          "optimizer.freeze_encoder)")
-    if o.name == "sgd":
-        optimizer: torch.optim.Optimizer = torch.optim.SGD(groups, momentum=o.momentum, weight_decay=o.weight_decay)
-    else:
-        opt_cls = torch.optim.AdamW if o.name == "adamw" else torch.optim.Adam
-        optimizer = opt_cls(groups, betas=o.betas, eps=o.eps, weight_decay=o.weight_decay)
-
+    optimizer = _build_optimizer(adapter, cfg.optimizer)
     sampler = torch.utils.data.DistributedSampler(patches, num_replicas=d.world, rank=d.rank, shuffle=True,
                                                   seed=cfg.seed, drop_last=True)
-    micro_per_epoch = len(sampler) // cfg.batch_size
-    steps_per_epoch = micro_per_epoch // cfg.accumulate
-    if steps_per_epoch < 1:
-        raise ConfigError(f"an epoch has {len(patches)} patches ({len(train_set)} images x {p.patches_per_image}) for "
-                          f"{d.world} process(es): fewer than batch_size x accumulate = "
-                          f"{cfg.batch_size * cfg.accumulate}; raise patches.patches_per_image or lower batch_size")
-    total_steps = min(v for v in (cfg.steps, None if cfg.epochs is None else cfg.epochs * steps_per_epoch) if v is not None)
-    n_epochs = math.ceil(total_steps / steps_per_epoch)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(cfg.schedule, total_steps, steps_per_epoch))
-    amp_dtype = _AMP[cfg.precision]
-    if cfg.precision == "fp16" and device.type != "cuda":
-        raise ConfigError("precision 'fp16' needs a CUDA device; use 'bf16' on CPU")
-    scaler = torch.amp.GradScaler(device.type, enabled=cfg.precision == "fp16")
-
+    steps_per_epoch, total_steps = _count_steps(cfg, len(sampler), len(patches), len(train_set), d.world)
+    scheduler, scaler = _build_schedule(cfg, optimizer, total_steps, steps_per_epoch, device)
     module = TrainForward(adapter, transform).to(device)
     net: nn.Module = module
     if d.world > 1:
         net = nn.parallel.DistributedDataParallel(module, device_ids=[d.local_rank] if device.type == "cuda" else None)
 
-    state: dict[str, Any] = {"step": 0, "epoch": 0, "micro_in_epoch": 0, "epoch_loss": [0.0, 0], "skipped": 0,
-                             "log": [], "metrics": [], "best": None, "step_seconds": [0.0, 0]}
+    state = _new_progress()
     if resume and previous is not None:
-        from safetensors.torch import load_model
-
-        load_model(adapter.model, str(previous / "model.safetensors"), device=str(device))
-        saved = torch.load(previous / "training_state.pt", map_location="cpu", weights_only=True)
-        optimizer.load_state_dict(saved["optimizer"])
-        scheduler.load_state_dict(saved["scheduler"])
-        scaler.load_state_dict(saved["scaler"])
-        _set_rng_state(saved["rng"])
-        state = saved["progress"]
+        state = _load_checkpoint(previous, adapter, optimizer, scheduler, scaler, device)
         if d.main:
             print(f"resuming from {previous} (step {state['step']} of {total_steps})", flush=True)
     elif resume and d.main:
         print(f"no checkpoint in {out}: starting from the beginning", flush=True)
+    losses = _LossAccumulator(d, device, *state.pop("epoch_loss", (0.0, 0)))
 
     metadata = {"patchwrap.adapter": cfg.model.adapter, "patchwrap.factory": cfg.model.factory,
-                "patchwrap.kwargs": json.dumps(cfg.model.kwargs, default=repr), "patchwrap.method": p.method,
+                "patchwrap.kwargs": json.dumps(cfg.model.kwargs, default=repr), "patchwrap.method": cfg.patches.method,
                 "patchwrap.patch_size": json.dumps(list(size)), "patchwrap.focal": json.dumps(focal)}
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "config.json", {"config": cfg.model_dump(mode="json", fallback=repr), "patch_size": list(size),
-                                         "focal": focal,
-                                         "loss": repr(loss_fn), "total_steps": total_steps,
+                                         "focal": focal, "loss": repr(loss_fn), "total_steps": total_steps,
                                          "steps_per_epoch": steps_per_epoch, "processes": d.world,
                                          "global_batch": cfg.batch_size * d.world * cfg.accumulate})
-    writer = _tensorboard(out) if d.main else None
-
-    def checkpoint() -> None:
-        if d.main:
-            full = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
-                    "rng": _rng_state(), "progress": state}
-            _save_checkpoint(out, state["step"], adapter.model, full, metadata, cfg.keep_checkpoints)
-            _write_csv(out / "train_log.csv", state["log"])
-        d.barrier()
-
     from tqdm import tqdm
 
     bar = tqdm(total=total_steps, initial=state["step"], desc="finetune", unit="step", dynamic_ncols=True,
                disable=not (cfg.progress and d.main))
-    ddp_checks: list[list[float]] = []
+    run = _Run(cfg=cfg, d=d, device=device, out=out, adapter=adapter, module=module, net=net, loss_fn=loss_fn,
+               optimizer=optimizer, scheduler=scheduler, scaler=scaler, losses=losses, state=state, metadata=metadata,
+               size=size, focal=focal, total_steps=total_steps, steps_per_epoch=steps_per_epoch,
+               writer=_tensorboard(out) if d.main else None, bar=bar)
+    n_epochs = math.ceil(total_steps / steps_per_epoch)
     while state["step"] < total_steps and state["epoch"] < n_epochs:
-        epoch = state["epoch"]
-        sampler.set_epoch(epoch)
-        patches.set_epoch(epoch)
-        loader = torch.utils.data.DataLoader(
-            patches, batch_size=cfg.batch_size, sampler=_SkipSampler(sampler, state["micro_in_epoch"] * cfg.batch_size),
-            num_workers=cfg.num_workers, drop_last=True, generator=torch.Generator().manual_seed(cfg.seed + epoch),
-            pin_memory=device.type == "cuda")
-        _set_train_mode(module, o.freeze_norm, o.freeze_encoder)
-        optimizer.zero_grad(set_to_none=True)
-        pending: list[float] = []  # losses of this step's micro-batches (nan = skipped)
-        t_step = time.perf_counter()
-        for batch in loader:
-            if state["micro_in_epoch"] >= steps_per_epoch * cfg.accumulate:
-                break
-            state["micro_in_epoch"] += 1
-            last_micro = len(pending) + 1 == cfg.accumulate
-            sync = net.no_sync() if d.world > 1 and not last_micro else nullcontext()
-            images, K = batch["image"].to(device, non_blocking=True), batch["K"].to(device, non_blocking=True)
-            target = batch["depth"].to(device, non_blocking=True)
-            mask = batch["valid"].to(device, non_blocking=True)
-            with sync:
-                with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                    outputs = net(images, K)
-                outputs = {k: (v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
-                           for k, v in outputs.items()}
-                try:
-                    loss = loss_fn(outputs, target, mask)
-                    pending.append(float(loss.detach()))
-                except NoValidPixelsError:
-                    loss = outputs["depth"].sum() * 0.0  # keeps every rank's backward (and DDP) in step
-                    pending.append(float("nan"))
-                    state["skipped"] += 1
-                scaler.scale(loss / cfg.accumulate).backward()
-            if not last_micro:
-                continue
-            good = [v for v in pending if not math.isnan(v)]
-            n_good, loss_sum = d.all_sum([len(good), sum(good)], device)
-            pending = []
-            if n_good == 0:
-                optimizer.zero_grad(set_to_none=True)
-                continue
-            grad_norm = float("nan")
-            if cfg.clip_grad_norm is not None:
-                scaler.unscale_(optimizer)
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.clip_grad_norm))
-            scaler.step(optimizer)
-            scaler.update()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
-            state["step"] += 1
-            step_loss = loss_sum / n_good
-            state["epoch_loss"][0] += step_loss
-            state["epoch_loss"][1] += 1
-            seconds = time.perf_counter() - t_step
-            state["step_seconds"][0] += seconds
-            state["step_seconds"][1] += 1
-            t_step = time.perf_counter()
-            lrs = {f"lr_{g.get('name', i)}": g["lr"] for i, g in enumerate(optimizer.param_groups)}
-            if state["step"] % cfg.log_every == 0 or state["step"] == 1 or state["step"] == total_steps:
-                row = {"step": state["step"], "epoch": epoch, "loss": step_loss, **lrs, "grad_norm": grad_norm,
-                       "seconds": seconds}
-                state["log"].append(row)
-                if writer is not None:
-                    writer.add_scalar("train/loss", step_loss, state["step"])
-            bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{optimizer.param_groups[-1]['lr']:.2e}")
-            bar.update(1)
-            end_of_epoch = state["micro_in_epoch"] >= steps_per_epoch * cfg.accumulate
-            if state["step"] >= total_steps or end_of_epoch:
-                break
-            if cfg.checkpoint_every and state["step"] % cfg.checkpoint_every == 0:
-                if d.world > 1:
-                    ddp_checks.append(_parameter_checksums(module, d, device))
-                checkpoint()
-        # end of an epoch (or of the run)
-        row: dict[str, Any] = {"epoch": epoch, "step": state["step"],
-                               "train_loss": state["epoch_loss"][0] / max(1, state["epoch_loss"][1]),
-                               "skipped_batches": state["skipped"],
-                               **{f"lr_{g.get('name', i)}": g["lr"] for i, g in enumerate(optimizer.param_groups)}}
-        last = state["step"] >= total_steps
-        if val_set is not None and (last or (epoch + 1) % cfg.validation.every_epochs == 0):
-            if d.main:
-                metrics = _validate(adapter, val_set, cfg, size, focal, device)
-                row.update({f"val_{k}": v for k, v in metrics.items()})
-                value = metrics[cfg.validation.metric]
-                best = state["best"]
-                better = best is None or (not math.isnan(value) and (
-                    value < best["value"] if cfg.validation.metric in _LOWER_IS_BETTER else value > best["value"]))
-                if better:
-                    state["best"] = {"epoch": epoch, "step": state["step"], "metric": cfg.validation.metric,
-                                     "value": value, "metrics": metrics}
-                    _save_weights(out / "best.safetensors", adapter.model, metadata)
-                    write_json(out / "best.json", state["best"])
-                if writer is not None:
-                    for k, v in metrics.items():
-                        writer.add_scalar(f"val/{k}", v, state["step"])
-                bar.write(f"epoch {epoch}: train loss {row['train_loss']:.4f}, val {cfg.validation.metric} {value:.4f}")
-            _set_train_mode(module, o.freeze_norm, o.freeze_encoder)
-            d.barrier()
-        state["metrics"].append(row)
-        if d.main:
-            _write_csv(out / "metrics.csv", state["metrics"])
-        state["epoch"] += 1
-        state["micro_in_epoch"] = 0
-        state["epoch_loss"] = [0.0, 0]
-        if d.world > 1:
-            ddp_checks.append(_parameter_checksums(module, d, device))
-        checkpoint()
+        _train_epoch(run, patches, sampler)
+        _end_epoch(run, val_set)
     bar.close()
-    if writer is not None:
-        writer.close()
-    final = out / "model.safetensors"
-    if d.main:
-        _save_weights(final, adapter.model, metadata)
-        _write_csv(out / "train_log.csv", state["log"])
-        log = state["log"]
-        write_json(out / "summary.json", {
-            "steps": state["step"], "epochs": state["epoch"], "processes": d.world,
-            "seconds_per_step": state["step_seconds"][0] / max(1, state["step_seconds"][1]),
-            "first_loss": log[0]["loss"] if log else None, "last_loss": log[-1]["loss"] if log else None,
-            "skipped_batches": state["skipped"], "best": state["best"],
-            "rank_parameter_checksums": ddp_checks})
-    d.barrier()
-    best = out / "best.safetensors"
-    return best if best.is_file() else final
+    if run.writer is not None:
+        run.writer.close()
+    return _finish(run)
 
 
 def _parameter_checksums(module: nn.Module, d: _Dist, device: torch.device) -> list[float]:

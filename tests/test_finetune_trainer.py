@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -329,3 +330,176 @@ def test_schedules():
     assert cos(0) == pytest.approx(1 / 11) and cos(9) == pytest.approx(10 / 11 * (1 + np.cos(np.pi * 0.09)) / 2)
     assert cos(50) == pytest.approx(0.5) and cos(100) == pytest.approx(0.0, abs=1e-12)
     assert lr_factor(ScheduleConfig(name="constant"), 10, 1)(7) == 1.0
+
+
+# ----------------------------------------------------------------------------------------- in-process runs on synthetic frames
+
+TINY_MODELS = '''
+import warnings
+
+import numpy as np
+import torch
+
+
+def frames(n=4, h=24, w=32, seed=0, empty_every=0):
+    """Random images with depth in [2, 12] m, 30 % of it missing; every ``empty_every``-th frame has none."""
+    rng = np.random.default_rng(seed)
+    items = []
+    for i in range(n):
+        depth = (2.0 + 10.0 * rng.random((h, w))).astype(np.float32)
+        depth[rng.random((h, w)) < 0.3] = 0.0
+        if empty_every and i % empty_every == 0:
+            depth[:] = 0.0
+        K = np.array([[30.0, 0.0, (w - 1) / 2], [0.0, 30.0, (h - 1) / 2], [0.0, 0.0, 1.0]])
+        items.append({"image": rng.integers(0, 256, (h, w, 3), dtype=np.uint8), "depth": depth, "K": K, "name": str(i)})
+    return items
+
+
+class HoleyDepth(torch.nn.Module):
+    """A two-layer conv net; in eval mode its depth is NaN at pixel (0, 0) and -1 at (0, 1) of every input,
+    and it warns once per call."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = torch.nn.Conv2d(3, 4, 3, padding=1)
+        self.head = torch.nn.Conv2d(4, 1, 1)
+
+    def forward(self, images):
+        depth = torch.exp(self.head(torch.relu(self.conv(images)))[:, 0] + 1.5)
+        if self.training:
+            return depth
+        warnings.warn("holey model in eval mode", RuntimeWarning)
+        depth = depth.clone()
+        depth[:, 0, 0] = float("nan")
+        depth[:, 0, 1] = -1.0
+        return depth
+'''
+
+
+@pytest.fixture
+def tiny_models(tmp_path, monkeypatch):
+    """The module ``tiny_trainer_models`` (synthetic frames, a small net with holes in its eval depth) on sys.path."""
+    folder = tmp_path / "modules"
+    folder.mkdir()
+    (folder / "tiny_trainer_models.py").write_text(TINY_MODELS)
+    monkeypatch.syspath_prepend(str(folder))
+    return "tiny_trainer_models"
+
+
+def tiny_config(out: Path, module: str, **over) -> dict:
+    """A run of HoleyDepth on synthetic frames: 4 images x 3 crops, batch 1 x accumulate 2 = 6 steps an epoch."""
+    frames = f"{module}:frames"
+    cfg = {
+        "model": {"factory": f"{module}:HoleyDepth", "adapter": "callable"},
+        "data": {"train": {"kind": "factory", "factory": frames, "kwargs": {"n": 4, "empty_every": 3}},
+                 "val": {"kind": "factory", "factory": frames, "kwargs": {"n": 2, "seed": 1}}},
+        "patches": {"method": "crop", "size": [12, 16], "patches_per_image": 3},
+        "optimizer": {"name": "adamw", "lr_encoder": 1e-2, "lr_decoder": 1e-2},
+        "schedule": {"name": "poly"},
+        "validation": {"method": "full"},
+        "epochs": 2,
+        "batch_size": 1,
+        "accumulate": 2,
+        "device": "cpu",
+        "out_dir": str(out),
+        "progress": False,
+    }
+    cfg.update(over)
+    return cfg
+
+
+def test_validation_counts_the_pixels_the_model_made_the_wrapper_drop(tmp_path, tiny_models, capsys):
+    out = tmp_path / "run"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train(tiny_config(out, tiny_models))
+    capsys.readouterr()
+    messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    # 2 pixels in each of the 2 validation frames (method full: one patch per frame), 2 validations
+    metrics = _csv(out / "metrics.csv")
+    assert [r["val_dropped_pixels"] for r in metrics] == ["4", "4"]
+    assert json.loads((out / "best.json").read_text())["metrics"]["dropped_pixels"] == 4
+    assert messages.count("validation dropped 4 patch pixels with non-finite or non-positive depth") == 2
+    assert not [m for m in messages if m.startswith("masking")]
+    assert messages.count("holey model in eval mode") == 4  # every other warning is passed on, none hidden
+
+
+def test_train_log_rows_every_log_every_steps_hold_those_steps_losses(tmp_path, tiny_models, capsys):
+    every = tiny_config(tmp_path / "every", tiny_models, steps=8, log_every=1)
+    sparse = tiny_config(tmp_path / "sparse", tiny_models, steps=8, log_every=3)
+    clipped = tiny_config(tmp_path / "clipped", tiny_models, steps=8, log_every=3, clip_grad_norm=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the holey model's validation warnings
+        for cfg in (every, sparse, clipped):
+            train(cfg)
+    capsys.readouterr()
+    by_step = {int(r["step"]): r for r in _csv(tmp_path / "every" / "train_log.csv")}
+    assert sorted(by_step) == list(range(1, 9))
+    log = _csv(tmp_path / "sparse" / "train_log.csv")
+    assert [int(r["step"]) for r in log] == [1, 3, 6, 8]  # the first, every third, the last
+    assert [r["loss"] for r in log] == [by_step[int(r["step"])]["loss"] for r in log]
+    assert "grad_norm" not in log[0]  # nothing computes it without clipping
+    clipped_log = _csv(tmp_path / "clipped" / "train_log.csv")
+    assert all(float(r["grad_norm"]) > 0 for r in clipped_log) and len(clipped_log) == 4
+    # metrics.csv's train_loss: the mean loss of each epoch's steps
+    metrics = _csv(tmp_path / "sparse" / "metrics.csv")
+    assert len(metrics) == 2
+    for epoch, row in enumerate(metrics):
+        steps = [float(r["loss"]) for r in by_step.values() if int(r["epoch"]) == epoch]
+        assert float(row["train_loss"]) == pytest.approx(sum(steps) / len(steps), rel=1e-12)
+    summary = json.loads((tmp_path / "sparse" / "summary.json").read_text())
+    assert summary["first_loss"] == float(by_step[1]["loss"]) and summary["last_loss"] == float(by_step[8]["loss"])
+    assert summary["skipped_batches"] > 0  # the frames without depth were met
+
+
+def test_the_loss_accumulator_keeps_the_step_and_epoch_means_on_the_device():
+    from patchwrap.finetune.trainer import _Dist, _LossAccumulator
+
+    losses = torch.rand(7, dtype=torch.float32) * 10
+    acc = _LossAccumulator(_Dist(), torch.device("cpu"))
+    for x in losses[:3]:
+        acc.add(x)
+    first = acc.close_step()
+    assert isinstance(first, torch.Tensor) and first.dtype == torch.float64
+    assert float(first) == sum(float(x) for x in losses[:3]) / 3  # the host's float sums, bit for bit
+    assert acc.close_step() is None  # a step without a valid micro-batch takes no step
+    for x in losses[3:]:
+        acc.add(x)
+    second = float(acc.close_step())
+    assert second == sum(float(x) for x in losses[3:]) / 4
+    assert acc.epoch_totals() == [float(first) + second, 2] and acc.epoch_mean() == (float(first) + second) / 2
+    acc.start_epoch()
+    assert acc.epoch_totals() == [0.0, 0] and acc.epoch_mean() == 0.0
+    resumed = _LossAccumulator(_Dist(), torch.device("cpu"), float(first), 1)
+    resumed.add(losses[0])
+    resumed.close_step()
+    assert resumed.epoch_totals() == [float(first) + float(losses[0]), 2]
+
+    class TwoEqualRanks(_Dist):
+        def all_sum(self, t: torch.Tensor) -> torch.Tensor:
+            return t * 2
+
+    ddp = _LossAccumulator(TwoEqualRanks(rank=0, world=2), torch.device("cpu"))
+    ddp.add(losses[0])
+    ddp.add(losses[1])
+    assert float(ddp.close_step()) == (float(losses[0]) + float(losses[1])) / 2  # sum over 4 batches / 4
+
+
+def test_a_run_resumed_from_a_mid_epoch_checkpoint_equals_the_uninterrupted_one(tmp_path, tiny_models, capsys):
+    import shutil
+
+    whole = tiny_config(tmp_path / "whole", tiny_models, log_every=2, checkpoint_every=1, keep_checkpoints=20)
+    resumed = dict(whole, out_dir=str(tmp_path / "resumed"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        train(whole)
+        shutil.copytree(tmp_path / "whole" / "checkpoints" / "step_00000004",
+                        tmp_path / "resumed" / "checkpoints" / "step_00000004")
+        train(resumed, resume=True)
+    assert "resuming from" in capsys.readouterr().out
+    a, b = _weights(tmp_path / "whole" / "model.safetensors"), _weights(tmp_path / "resumed" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    for name in ("train_log.csv", "metrics.csv"):
+        la, lb = _csv(tmp_path / "whole" / name), _csv(tmp_path / "resumed" / name)
+        assert [{k: v for k, v in r.items() if k != "seconds"} for r in la] == \
+               [{k: v for k, v in r.items() if k != "seconds"} for r in lb], name
