@@ -4,8 +4,8 @@ The bundled model (``evals/demo_model/``) is the reproduction's Warp run on the 
 horizontal), stored in float16; ``RECIPE.md`` beside it says how it was made. The demo renders a held-out
 world frame with exact depth, predicts it with the three methods through ``PatchWrapper`` and scores them
 with ``patchwrap.evals.evaluate`` (common pixels, by image thirds), writing ``report.md``, ``summary.json``,
-``per_image.csv`` and ``figure_000.png`` (image, ground truth, each method's layout, depth on one colour
-scale and error map).
+``per_image.csv`` and ``figure_000_<frame>.png`` (``patchwrap.evals.figures.eval_figure``: image, ground truth,
+each method's layout, depth on one colour scale and AbsRel error map, each titled, with colour bars and a legend).
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ def run_demo(out: Path, *, seed_index: int = 0, model: Optional[Path] = None, th
     if threads is not None:
         torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    adapter = load_demo_model(model)
+    model_path = DEMO_MODEL if model is None else Path(model)
+    adapter = load_demo_model(model_path)
     item = render_frame(TEST_SEEDS[seed_index], DEMO_PRESET)
     wrappers = {
         "full": PatchWrapper(adapter, method="full"),
@@ -59,7 +60,11 @@ def run_demo(out: Path, *, seed_index: int = 0, model: Optional[Path] = None, th
     log = out / "per_image.jsonl"
     if log.exists():
         log.unlink()  # a demo always scores afresh
-    summary = evaluate(wrappers, [item], out, figures=1, progress=progress)
+    st = model_path.stat()
+    stamp = {"path": str(model_path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    extra = {"model_factory": f"{small_net.__module__}:{small_net.__name__}", "adapter": "baseline",
+             "checkpoints": {m: stamp for m in wrappers}}
+    summary = evaluate(wrappers, [item], out, figures=1, progress=progress, fingerprint_extra=extra)
     summary["seconds"] = time.perf_counter() - t0
     summary["frame"] = item["name"]
     return summary

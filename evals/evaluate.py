@@ -25,13 +25,14 @@ from typing import Any, Optional
 
 import numpy as np
 
-from patchwrap.io import atomic_write, colorize_depth, draw_layout, inverse_depth_range, write_image, write_json
+from patchwrap.io import atomic_write, write_image, write_json
 from patchwrap.validation import check_image
 from patchwrap.wrapper import PatchWrapper
 
+from .figures import eval_figure, figure_filename
 from .metrics import METRIC_KEYS, aggregate, depth_metrics, region_masks
 
-__all__ = ["evaluate", "render_report", "run_fingerprint", "RunMismatchError", "REGIONS", "LOG_FILE", "RUN_FILE"]
+__all__ = ["evaluate", "render_report", "describe_run", "run_fingerprint", "RunMismatchError", "REGIONS", "LOG_FILE", "RUN_FILE"]
 
 REGIONS = ("all", "left", "centre", "right")
 TABLE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "d1", "d2", "d3")
@@ -204,7 +205,7 @@ def evaluate(
     fingerprint = run_fingerprint(wrappers, dataset if callable(getattr(dataset, "fingerprint", None)) else items,
                                   **opts, extra=fingerprint_extra)
     if force:
-        for old in (log_path, *out.glob("figure_[0-9][0-9][0-9].png")):
+        for old in (log_path, *out.glob("figure_[0-9][0-9][0-9]*.png")):
             old.unlink(missing_ok=True)
     done = _done(log_path)
     _check_resume(out, fingerprint, done)
@@ -238,21 +239,100 @@ def evaluate(
             os.fsync(log.fileno())
             done[name] = row
             if i < figures:
-                _figure(out / f"figure_{i:03d}.png", item, preds, gt, max_depth)
-    summary = render_report(list(done.values()), out, list(wrappers))
+                _figure(out / figure_filename(i, name), item, preds, gt, opts)
+    summary = render_report(list(done.values()), out, list(wrappers), run=fingerprint)
     summary["seconds"] = time.perf_counter() - t0
     return summary
 
 
-def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequence[str]) -> dict[str, Any]:
-    """Write ``report.md``, ``summary.json`` and ``per_image.csv`` from per-image rows; returns the summary."""
+def _same_or_each(values: Mapping[str, Any]) -> str:
+    """One value when every method has it, else ``method: value`` for each."""
+    distinct = {json.dumps(v, sort_keys=True, default=str) for v in values.values()}
+    if len(distinct) == 1:
+        return str(next(iter(values.values())))
+    return "; ".join(f"{m}: {v}" for m, v in values.items())
+
+
+def _checkpoint_text(stamp: Any) -> str:
+    if not stamp:
+        return "none (the model factory's own weights)"
+    if isinstance(stamp, Mapping):
+        size = stamp.get("size")
+        return f"{stamp.get('path')}" + (f" ({size / 2**20:.1f} MiB)" if isinstance(size, (int, float)) else "")
+    return str(stamp)
+
+
+def describe_run(run: Optional[Mapping[str, Any]], methods: Sequence[str], date: Optional[str] = None) -> dict[str, str]:
+    """What was evaluated, in words, from a run fingerprint (``run_fingerprint``): model, adapter, checkpoint,
+    data, crop, depth range, methods and the report's date (UTC). Keys are the report's header labels."""
+    run = run or {}
+    wrappers = run.get("wrappers", {})
+    extra = run.get("extra", {}) or {}
+    options = run.get("options", {})
+    out: dict[str, str] = {}
+    models = {m: wrappers.get(m, {}).get("model") or wrappers.get(m, {}).get("type") or "?" for m in methods}
+    model = _same_or_each(models)
+    if extra.get("model_factory"):
+        model += f" (factory {extra['model_factory']})"
+    out["Model"] = model
+    adapters = {m: wrappers.get(m, {}).get("adapter", "?") for m in methods}
+    adapter = _same_or_each(adapters)
+    if extra.get("adapter"):
+        adapter += f" (--adapter {extra['adapter']})"
+    out["Adapter"] = adapter
+    if "checkpoints" in extra or "checkpoint" in extra:
+        stamps = extra.get("checkpoints") or {m: extra.get("checkpoint") for m in methods}
+        out["Checkpoint"] = _same_or_each({m: _checkpoint_text(stamps.get(m)) for m in methods})
+    else:
+        out["Checkpoint"] = "not recorded (the caller gave no fingerprint_extra)"
+    data = run.get("dataset", {})
+    where = next((str(data[k]) for k in ("manifest", "root", "raw_root") if data.get(k)), None)
+    names = data.get("names") or []
+    shown = ", ".join(map(str, names[:3])) + (", ..." if len(names) > 3 else "")
+    kind = data.get("type", "in-memory items")
+    out["Data"] = (f"{kind}" + (f" at {where}" if where else "") + f", {data.get('count', len(names))} images"
+                   + (f" ({shown})" if shown else ""))
+    crop = options.get("crop")
+    out["Crop"] = crop if crop else "none (every pixel with ground truth)"
+    lo, hi = options.get("min_depth"), options.get("max_depth")
+    out["Depth range"] = f"{lo:g} m to {hi:g} m (ground truth outside is not scored)" if lo is not None else "?"
+    described = []
+    for m in methods:
+        st = wrappers.get(m, {}).get("settings", {})
+        bits = [] if st.get("method", m) == m else [str(st.get("method"))]
+        if st.get("patch_size"):
+            bits.append("patches {}x{}".format(*st["patch_size"]))
+        if st.get("num_patches"):
+            bits.append(f"{st['num_patches']} patches")
+        if st.get("focal"):
+            bits.append(f"f'={st['focal']:g}")
+        described.append(f"{m} ({', '.join(bits)})" if bits else m)
+    out["Methods"] = ", ".join(described)
+    out["Date"] = date or time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    return out
+
+
+def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequence[str], *,
+                  run: Optional[Mapping[str, Any]] = None, date: Optional[str] = None) -> dict[str, Any]:
+    """Write ``report.md``, ``summary.json`` and ``per_image.csv`` from per-image rows; returns the summary.
+
+    ``run`` (the run fingerprint, ``run_fingerprint``; by default ``out``'s ``run.json`` if there is one) names
+    what was evaluated: the report's header and summary's ``"run"`` (``describe_run``), dated ``date`` (default:
+    now, UTC)."""
+    if run is None and (out / RUN_FILE).is_file():
+        try:
+            run = json.loads((out / RUN_FILE).read_text())
+        except (OSError, json.JSONDecodeError):
+            run = None
+    header = describe_run(run, methods, date)
     rows = sorted(rows, key=lambda r: r["name"])
-    summary: dict[str, Any] = {"images": len(rows), "methods": list(methods), "common": {}, "own": {}}
+    summary: dict[str, Any] = {"images": len(rows), "methods": list(methods), "run": header, "common": {}, "own": {}}
     for pixels in ("common", "own"):
         for m in methods:
             summary[pixels][m] = {reg: aggregate([r[pixels][m][reg] for r in rows]) for reg in REGIONS}
     write_json(out / "summary.json", summary)
-    lines = [f"# Evaluation on {len(rows)} images", "",
+    lines = [f"# Evaluation on {len(rows)} image{'s' if len(rows) != 1 else ''}", "",
+             *(f"- {k}: {v}" for k, v in header.items()), "",
              "Common pixels (every method predicts them), whole image:", "",
              "| method | " + " | ".join(TABLE_KEYS) + " | pixels |", "|---" * (len(TABLE_KEYS) + 2) + "|"]
     for m in methods:
@@ -283,24 +363,9 @@ def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequenc
     return summary
 
 
-def _figure(path: Path, item: Mapping[str, Any], preds: Mapping[str, Any], gt: np.ndarray, max_depth: float) -> None:
-    """Image and ground truth, then per method: its patch layout drawn on the image, its depth (the ground
-    truth's colour scale) and its abs-rel error map (bright = large)."""
+def _figure(path: Path, item: Mapping[str, Any], preds: Mapping[str, Any], gt: np.ndarray,
+            opts: Mapping[str, Any]) -> None:
+    """The qualitative figure of one image (``patchwrap.evals.figures.eval_figure``)."""
     batch, _, _ = check_image(item["image"], "image")
     rgb = (batch[0].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
-    valid_gt = gt > 0
-    scale = inverse_depth_range(gt, valid_gt) or (1 / max_depth, 1.0)
-
-    def shared(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        return colorize_depth(depth, valid, inv_range=scale)
-
-    panels = [rgb, shared(gt, valid_gt)]
-    for p in preds.values():
-        depth, valid = np.asarray(p.depth), np.asarray(p.valid)
-        panels.append(draw_layout(rgb, [c.footprint() for c in p.layout.patches], color=(255, 255, 0)))
-        panels.append(shared(depth, valid))
-        err = np.zeros_like(gt)
-        both = valid & valid_gt
-        err[both] = np.abs(depth[both] - gt[both]) / gt[both]
-        panels.append(colorize_depth(1.0 / np.clip(err, 1e-4, None), both) if both.any() else np.zeros_like(rgb))
-    write_image(path, np.concatenate(panels, axis=0))
+    write_image(path, eval_figure(rgb, gt, preds, name=str(item["name"]), **opts).image)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -41,16 +40,16 @@ def test_bundled_model_beats_a_constant_depth_on_unseen_frames():
 def test_patchwrap_demo_runs_end_to_end(tmp_path, capsys):
     from patchwrap.cli import main
 
-    t0 = time.perf_counter()
     assert main(["demo", "--out", str(tmp_path)]) == 0
-    seconds = time.perf_counter() - t0
     printed = capsys.readouterr().out
     for method in ("full", "crop", "warp"):
         assert f"| {method} |" in printed
-    for name in ("report.md", "summary.json", "per_image.csv", "figure_000.png"):
+    for name in ("report.md", "summary.json", "per_image.csv"):
         assert (tmp_path / name).is_file(), name
+    frame = render_frame(TEST_SEEDS[0], DEMO_PRESET)["name"]
+    assert [p.name for p in tmp_path.glob("figure_*.png")] == [f"figure_000_{frame}.png"]
+    report = (tmp_path / "report.md").read_text()
+    assert f"- Checkpoint: {DEMO_MODEL.resolve()}" in report and "- Adapter: patchwrap.adapters.baseline." in report
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert set(summary["methods"]) == {"full", "crop", "warp"}
     assert all(summary["common"][m]["all"]["pixels"] > 10_000 for m in ("full", "crop", "warp"))
-    with capsys.disabled():
-        print(f"\npatchwrap demo: {seconds:.1f} s")

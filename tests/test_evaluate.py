@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import cv2
 import numpy as np
@@ -36,7 +37,8 @@ def test_camera_aware_oracle_scores_almost_perfectly_with_crop_and_warp(tmp_path
     for m in wrappers:
         a = summary["common"][m]["all"]
         assert a["d1"] > 0.999 and a["abs_rel"] < 2e-3, (m, a)
-    assert (tmp_path / "figure_000.png").is_file() and not (tmp_path / "figure_001.png").exists()
+    figures = sorted(p.name for p in tmp_path.glob("figure_*.png"))
+    assert figures == ["figure_000_scene_0.png"]  # one figure, named after its frame
     report = (tmp_path / "report.md").read_text()
     assert "| crop |" in report and "| warp |" in report and "left | centre | right" in report
 
@@ -82,6 +84,7 @@ def test_resuming_gives_the_same_report(tmp_path):
     assert len(calls) == 1  # only the third image was predicted again
     a = json.loads((tmp_path / "straight" / "summary.json").read_text())
     b = json.loads((tmp_path / "resumed" / "summary.json").read_text())
+    a["run"].pop("Date"), b["run"].pop("Date")  # when each report was written
     assert a == b
     assert (tmp_path / "straight" / "per_image.csv").read_text() == (tmp_path / "resumed" / "per_image.csv").read_text()
     calls.clear()
@@ -237,3 +240,39 @@ def test_patchwrap_eval_refuses_another_checkpoint_or_method_set_without_force(t
     assert json.loads((out / "run.json").read_text())["extra"]["checkpoints"]["full"]["path"] == str(b.resolve())
     assert main([*base, "--methods", "full", "--checkpoint", str(b)]) == 0  # the same run: resumes, nothing new
     assert log_rows(out) == rows
+
+
+def test_report_names_model_adapter_checkpoint_data_crop_depth_range_and_date(tmp_path, monkeypatch):
+    import torch
+
+    data = write_manifest(tmp_path / "data")
+    (tmp_path / "report_constant_model.py").write_text(CONST_MODEL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    ckpt = tmp_path / "c.pth"
+    torch.save({"depth": torch.tensor(5.0)}, ckpt)
+    out = tmp_path / "o"
+    assert main(["eval", str(data), "--model", "report_constant_model:build", "--adapter", "callable",
+                 "--checkpoint", str(ckpt), "--methods", "full,crop", "--patch-size", "96x144", "--crop", "garg",
+                 "--max-depth", "60", "--figures", "1", "--out", str(out)]) == 0
+    lines = (out / "report.md").read_text().splitlines()
+    header = {line[2:].split(": ", 1)[0]: line[2:].split(": ", 1)[1] for line in lines[:12] if line.startswith("- ")}
+    assert lines[0] == "# Evaluation on 2 images"
+    assert header["Model"] == "report_constant_model.ConstantDepth (factory report_constant_model:build)"
+    assert header["Adapter"] == "patchwrap.adapter.CallableAdapter (--adapter callable)"
+    assert header["Checkpoint"].startswith(str(ckpt.resolve()))
+    assert header["Data"].startswith(f"ManifestDataset at {data.resolve()}, 2 images (im0, im1)")
+    assert header["Crop"] == "garg" and header["Depth range"].startswith("0.001 m to 60 m")
+    assert header["Methods"] == "full, crop (patches 96x144)"
+    assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d UTC", header["Date"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run"] == header
+    assert [p.name for p in out.glob("figure_*.png")] == ["figure_000_im0.png"]
+
+
+def test_report_without_caller_details_says_the_checkpoint_is_not_recorded(tmp_path):
+    evaluate({"warp": PatchWrapper(DistanceOracle(), patch_size=(96, 144))}, scene_items(1), tmp_path,
+             progress=False, figures=0)
+    report = (tmp_path / "report.md").read_text()
+    assert "- Model: patchwrap.synthetic.DistanceOracle\n" in report
+    assert "- Checkpoint: not recorded" in report and "- Data: in-memory items, 1 images (scene_0)" in report
+    assert "- Crop: none" in report

@@ -198,7 +198,7 @@ def test_the_installed_wheel_imports_and_runs_the_demo_outside_the_checkout(whee
     demo = subprocess.run([sys.executable, "-m", "patchwrap", "demo", "--out", str(work / "demo")],
                           capture_output=True, text=True, env=env, cwd=work)
     assert demo.returncode == 0, demo.stderr[-2000:]
-    assert (work / "demo" / "report.md").is_file() and (work / "demo" / "figure_000.png").is_file()
+    assert (work / "demo" / "report.md").is_file() and list((work / "demo").glob("figure_000_*.png"))
 
 
 def test_tests_share_stand_ins_through_a_helper_module_not_each_other():
