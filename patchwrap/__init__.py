@@ -10,19 +10,39 @@ One import name: the family adapters, the evaluation harness and the trainer ins
 modules) never imports them; it owns the adapter contract (``patchwrap.adapter``).
 """
 
+import importlib as _importlib
 from pathlib import Path as _Path
+from typing import TYPE_CHECKING
 
 from . import _checkout
 
 _checkout.install(_Path(__file__).resolve().parent)
 
-from .adapter import CallableAdapter, DepthAdapter, TrainOutput  # noqa: E402
-from .camera import Intrinsics  # noqa: E402
-from .constraints import InputConstraints  # noqa: E402
-from .extract import DepthPatches, extract_depth, extract_patches, patch_valid_mask  # noqa: E402
-from .layout import PatchCamera, PatchLayout, coverage_mask, make_patch, plan_layout  # noqa: E402
-from .merge import MergedDepth, merge_patches  # noqa: E402
-from .wrapper import DepthPrediction, PatchWrapper, predict_patches  # noqa: E402
+__version__ = "0.1.0"
+
+#: Public name -> the module that defines it. Imported on first access (PEP 562), so that ``import
+#: patchwrap`` and ``patchwrap --help`` do not pay for torch.
+_EXPORTS = {
+    "Intrinsics": "camera",
+    "InputConstraints": "constraints",
+    "PatchCamera": "layout",
+    "PatchLayout": "layout",
+    "plan_layout": "layout",
+    "make_patch": "layout",
+    "coverage_mask": "layout",
+    "extract_patches": "extract",
+    "extract_depth": "extract",
+    "patch_valid_mask": "extract",
+    "DepthPatches": "extract",
+    "merge_patches": "merge",
+    "MergedDepth": "merge",
+    "PatchWrapper": "wrapper",
+    "DepthPrediction": "wrapper",
+    "predict_patches": "wrapper",
+    "DepthAdapter": "adapter",
+    "TrainOutput": "adapter",
+    "CallableAdapter": "adapter",
+}
 
 __all__ = [
     "Intrinsics",
@@ -46,4 +66,30 @@ __all__ = [
     "CallableAdapter",
 ]
 
-__version__ = "0.1.0"
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        try:  # a submodule not imported yet (patchwrap.geometry after a bare ``import patchwrap``)
+            return _importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(_importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
+
+
+if TYPE_CHECKING:
+    from .adapter import CallableAdapter, DepthAdapter, TrainOutput
+    from .camera import Intrinsics
+    from .constraints import InputConstraints
+    from .extract import DepthPatches, extract_depth, extract_patches, patch_valid_mask
+    from .layout import PatchCamera, PatchLayout, coverage_mask, make_patch, plan_layout
+    from .merge import MergedDepth, merge_patches
+    from .wrapper import DepthPrediction, PatchWrapper, predict_patches

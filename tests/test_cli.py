@@ -29,7 +29,7 @@ def test_predict_demo_writes_depth_close_to_the_exact_scene(tmp_path, capsys):
     assert np.allclose(png[valid] / 256.0, depth[valid], atol=1 / 256)
     assert (png[~valid] == 0).all()
     color = cv2.imread(str(out / "demo_color.png"))
-    assert color.shape == (*depth.shape, 3)
+    assert color.shape[1] == depth.shape[1] and color.shape[0] > depth.shape[0]  # the map, a title and a bar
     assert "240x360" in capsys.readouterr().out
 
 
@@ -268,3 +268,171 @@ def test_eval_takes_one_checkpoint_per_method_and_its_training_focal(tmp_path, c
     assert summary["common"]["full"]["all"]["abs_rel"] != summary["common"]["warp"]["all"]["abs_rel"]
     assert main([*argv[:-2], "--checkpoint", "crop=x.pth", "--out", str(tmp_path / "e2")]) == 2
     assert "method=FILE" in capsys.readouterr().err
+
+
+# --- issue 11: manifests with one K per image, depth maps in folders, --K with negatives, --version, help ---
+
+K_A = [[150.0, 0.0, 143.5], [0.0, 150.0, 47.5], [0.0, 0.0, 1.0]]
+K_B = [[300.0, 0.0, 143.5], [0.0, 300.0, 47.5], [0.0, 0.0, 1.0]]
+
+
+def _depth_png(path, size=(96, 288)):
+    cv2.imwrite(str(path), np.full(size, 2560, np.uint16))
+
+
+def _manifest_folder(tmp_path, entries=None):
+    folder = tmp_path / "data"
+    folder.mkdir()
+    for name in ("a", "b"):
+        _red_image(folder / f"{name}.png")
+        _depth_png(folder / f"{name}_lidar.png")
+    entries = entries or [{"image": "a.png", "depth": "a_lidar.png", "depth_scale": 256.0, "K": K_A},
+                          {"image": "b.png", "depth": "b_lidar.png", "depth_scale": 256.0, "K": K_B}]
+    (folder / "manifest.json").write_text(json.dumps(entries))
+    return folder
+
+
+def _summary(out):
+    return json.loads((out / "summary.json").read_text())
+
+
+@pytest.mark.parametrize("how", ["folder", "manifest", "calib"])
+def test_a_manifest_gives_each_image_its_own_K(tmp_path, capsys, how):
+    folder = _manifest_folder(tmp_path)
+    argv = {"folder": [str(folder)], "manifest": ["--manifest", str(folder / "manifest.json")],
+            "calib": [str(folder), "--calib", str(folder / "manifest.json")]}[how]
+    out = tmp_path / "o"
+    assert main(["predict", *argv, "--model", ORACLE, "--method", "full", "--out", str(out)]) == 0
+    summary = _summary(out)
+    assert [e["image"] for e in summary["images"]] == ["a", "b"]  # exactly the manifest's images: no *_lidar.png
+    assert [e["K"] for e in summary["images"]] == [K_A, K_B]
+    assert summary["K"] is None  # no single K for the run
+    assert "skipped" not in capsys.readouterr().err
+
+
+def test_calib_manifest_looks_up_listed_files_and_refuses_unlisted_ones(tmp_path, capsys):
+    folder = _manifest_folder(tmp_path)
+    out = tmp_path / "o"
+    assert main(["predict", str(folder / "b.png"), "--calib", str(folder / "manifest.json"), "--model", ORACLE,
+                 "--method", "full", "--out", str(out)]) == 0
+    assert _summary(out)["images"][0]["K"] == K_B
+    _red_image(tmp_path / "other.png")
+    assert main(["predict", str(tmp_path / "other.png"), "--calib", str(folder / "manifest.json"), "--model", ORACLE,
+                 "--method", "full", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "holds 2 cameras with different K and does not say which applies" in err
+    assert "a.png (fx=150.0)" in err and "b.png (fx=300.0)" in err
+
+
+def test_one_K_for_many_images_and_K_overrides_a_manifest(tmp_path):
+    folder = _manifest_folder(tmp_path)
+    out = tmp_path / "o"
+    assert main(["predict", str(folder), "--K", "200,200,143.5,47.5", "--model", ORACLE, "--method", "full",
+                 "--out", str(out)]) == 0
+    summary = _summary(out)
+    K = [[200.0, 0.0, 143.5], [0.0, 200.0, 47.5], [0.0, 0.0, 1.0]]
+    assert summary["K"] == K and [e["K"] for e in summary["images"]] == [K, K]
+
+
+def test_non_pinhole_cameras_are_refused(tmp_path, capsys):
+    mei = {"model": "mei", "width": 288, "height": 96, "fx": 100, "fy": 100, "cx": 143.5, "cy": 47.5, "xi": 2.2}
+    folder = _manifest_folder(tmp_path, [{"image": "a.png", "depth_kind": "distance", "camera": mei}])
+    for extra in ([], ["--K", "150,150,143.5,47.5"]):
+        assert main(["predict", str(folder), *extra, "--model", ORACLE, "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert "camera model 'mei' is not supported yet: only pinhole" in err and "Traceback" not in err
+
+
+def test_a_bad_manifest_names_the_entry_and_key(tmp_path, capsys):
+    folder = _manifest_folder(tmp_path, [{"image": "a.png", "K": K_A}, {"image": "b.png", "K": [[1, 2, 3]]}])
+    assert main(["predict", str(folder), "--model", ORACLE, "--out", str(tmp_path / "o")]) == 2
+    assert "entry 1 (b.png): key 'K'" in capsys.readouterr().err
+
+
+def test_kitti_calibration_camera_choice(tmp_path, capsys):
+    calib = tmp_path / "calib_cam_to_cam.txt"
+    calib.write_text("P_rect_00: 100 0 143.5 0 0 100 47.5 0 0 0 1 0\nP_rect_03: 150 0 143.5 0 0 150 47.5 0 0 0 1 0\n")
+    assert read_calibration(calib, "03")[0, 0] == 150
+    with pytest.raises(UsageError, match=r"has no camera '02': it holds 2 cameras \(00, 03\); choose one with --camera"):
+        read_calibration(calib)
+    _red_image(tmp_path / "a.png")
+    assert main(["predict", str(tmp_path / "a.png"), "--calib", str(calib), "--camera", "00", "--model", ORACLE,
+                 "--method", "full", "--out", str(tmp_path / "o")]) == 0
+    assert _summary(tmp_path / "o")["images"][0]["K"][0][0] == 100
+
+
+def test_a_folder_without_manifest_skips_depth_maps_once_with_a_notice(tmp_path, capsys):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for name in ("CAM_A", "CAM_B"):
+        _red_image(folder / f"{name}.png")
+        _depth_png(folder / f"{name}_lidar.png")
+    _depth_png(folder / "sync_depth_00000.png")
+    out = tmp_path / "o"
+    assert main(["predict", str(folder), "--K", "150,150,143.5,47.5", "--model", ORACLE, "--method", "full",
+                 "--out", str(out)]) == 0
+    assert [e["image"] for e in _summary(out)["images"]] == ["CAM_A", "CAM_B"]
+    err = capsys.readouterr().err
+    assert err.count("skipped 3 single-channel 16-bit files") == 1 and "--glob" in err
+    assert main(["predict", str(folder), "--glob", "CAM_A.*", "--K", "150,150,143.5,47.5", "--model", ORACLE,
+                 "--method", "full", "--out", str(tmp_path / "g")]) == 0
+    assert [e["image"] for e in _summary(tmp_path / "g")["images"]] == ["CAM_A"]
+    assert "skipped" not in capsys.readouterr().err
+
+
+def test_K_values_may_start_with_a_minus(tmp_path, capsys):
+    _red_image(tmp_path / "a.png")
+    base = ["predict", str(tmp_path / "a.png"), "--model", ORACLE, "--method", "full", "--out", str(tmp_path / "o")]
+    # reaches the K check (argparse alone says "expected one argument")
+    assert main([*base, "--K", "-150,150,143.5,47.5"]) == 2
+    assert "--K: Intrinsics focal lengths must be > 0" in capsys.readouterr().err
+    assert main([*base, "--K", "-150,0,143.5,0,150,47.5,0,0,1"]) == 2  # the 9-value form too
+    assert "--K: Intrinsics focal lengths must be > 0" in capsys.readouterr().err
+    assert main([*base, "--K", "150,150,143.5,47.5"]) == 0
+
+
+def test_version(capsys):
+    import patchwrap
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"patchwrap {patchwrap.__version__}"
+
+
+def test_help_shows_every_default_and_no_markup(capsys):
+    assert main(["--help"]) == 0
+    top = capsys.readouterr().out
+    assert "``" not in top and "--version" in top
+    assert main(["predict", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for fragment in ("(default: warp)", "(default: 16)", "(default: 1)", "(default: 0.0)", "(default: outputs/predict)",
+                     "(default: 02)", "--manifest FILE", "--glob PATTERN", "current directory is on the import path"):
+        assert fragment in text, fragment
+    assert main(["eval", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: full,crop,warp)" in text and "(default: 80.0)" in text
+
+
+def test_help_imports_neither_torch_nor_numpy_from_the_cli():
+    # the package's own __init__ imports torch (not this module's doing): a bare package shows what cli costs
+    code = ("import sys, types, contextlib, io\n"
+            "pkg = types.ModuleType('patchwrap'); pkg.__path__ = [sys.argv[1]]; sys.modules['patchwrap'] = pkg\n"
+            "from patchwrap.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    assert main(['--help']) == 0 and main(['predict', '--help']) == 0\n"
+            "print(sorted(m for m in ('torch', 'numpy', 'cv2', 'pydantic') if m in sys.modules))\n")
+    folder = os.path.dirname(os.path.abspath(__import__("patchwrap.cli").cli.__file__))
+    done = subprocess.run([sys.executable, "-c", code, folder], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
+
+
+def test_model_from_the_current_directory(tmp_path, monkeypatch, capsys):
+    (tmp_path / "cli_cwd_model.py").write_text(ORDER_MODEL)
+    _red_image(tmp_path / "a.png")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    monkeypatch.delitem(sys.modules, "cli_cwd_model", raising=False)
+    assert main(["predict", "a.png", "--K", "150,150,143.5,47.5", "--model", "cli_cwd_model:build", "--method", "full",
+                 "--out", "o"]) == 0
+    out = capsys.readouterr().out
+    assert "1 patches" not in out and "1 image;" in out
