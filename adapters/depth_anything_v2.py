@@ -71,6 +71,9 @@ class DepthAnythingV2Adapter(DepthAdapter):
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("pretrained.",)
     checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
     checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)
+    #: Pixels per planned patch, near what the model was trained at: short side 518 (train crops 518x518),
+    #: at aspect up to 2: 518x1036.
+    pixel_budget: ClassVar[int] = 518 * 1036
     stride: ClassVar[int] = 14
 
     def __init__(self, model: Any, constraints: Optional[InputConstraints] = None, *,
@@ -91,7 +94,7 @@ class DepthAnythingV2Adapter(DepthAdapter):
 
     def default_constraints(self) -> InputConstraints:
         return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=IMAGENET_MEAN,
-                                camera_input=False)
+                                camera_input=False, pixel_budget=self.pixel_budget)
 
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
         x = normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.stride, self.name)  # asserted upstream

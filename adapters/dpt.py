@@ -68,6 +68,8 @@ class DPTAdapter(DepthAdapter):
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("pretrained.",)
     checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
     checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)
+    #: Pixels per planned patch, near what the model was trained at: the KITTI model's 352x1216.
+    pixel_budget: ClassVar[int] = 352 * 1216
     stride: ClassVar[int] = 32
     #: Shared by every DPTAdapter: upstream's activations dict is shared by every DPT model.
     _forward_lock: ClassVar[threading.Lock] = threading.Lock()
@@ -105,7 +107,8 @@ class DPTAdapter(DepthAdapter):
                                   UserWarning, stacklevel=2)
 
     def default_constraints(self) -> InputConstraints:
-        return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=DPT_MEAN, camera_input=False)
+        return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=DPT_MEAN, camera_input=False,
+                                pixel_budget=self.pixel_budget)
 
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
         x = normalised(images, self.model, DPT_MEAN, DPT_STD, self.constraints.stride, self.name)

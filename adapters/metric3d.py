@@ -65,6 +65,8 @@ CANONICAL_FOCAL = 1000.0
 STRIDE = {"v2": 28, "v1": 32}
 #: The size the upstream recipe resizes (keep aspect) and pads every image to.
 TRAINING_SIZE = {"v2": (616, 1064), "v1": (544, 1216)}
+#: Pixels per planned patch: the training size's (the planner keeps default patches at or under it).
+PIXEL_BUDGET = {v: h * w for v, (h, w) in TRAINING_SIZE.items()}
 #: Depth-bin ranges (canonical metres) of the upstream configs, used when a decoder does not say.
 DEPTH_RANGE = {"v2": (0.1, 200.0), "v1": (0.3, 150.0)}
 #: Bin counts of the upstream decoders, used when a decoder does not say.
@@ -167,7 +169,7 @@ class Metric3DAdapter(DepthAdapter):
     def default_constraints(self) -> InputConstraints:
         return InputConstraints(
             stride=STRIDE[self.version], canonical_focal=CANONICAL_FOCAL, render_focal=None,
-            pad_value=tuple(m / 255.0 for m in MEAN), camera_input=True,
+            pad_value=tuple(m / 255.0 for m in MEAN), camera_input=True, pixel_budget=PIXEL_BUDGET[self.version],
         )
 
     @staticmethod

@@ -59,6 +59,8 @@ class NeWCRFsAdapter(DepthAdapter):
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("backbone.",)
     checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
     checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)
+    #: Pixels per planned patch, near what the model was trained at: KITTI's KB crop 352x1216 (train crops 352x1120).
+    pixel_budget: ClassVar[int] = 352 * 1216
     stride: ClassVar[int] = 32
 
     def __init__(self, model: Any, constraints: Optional[InputConstraints] = None, *,
@@ -78,7 +80,7 @@ class NeWCRFsAdapter(DepthAdapter):
 
     def default_constraints(self) -> InputConstraints:
         return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=IMAGENET_MEAN,
-                                camera_input=False)
+                                camera_input=False, pixel_budget=self.pixel_budget)
 
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
         x = normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.constraints.stride, self.name)

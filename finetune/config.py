@@ -1,12 +1,22 @@
 """The fine-tuning configuration: one pydantic model, read from YAML or JSON, validated once.
 
 Unknown keys and bad values fail with the key's dotted path (``optimizer.lr_encoder: Input should be
-greater than 0``). Paths are taken as written (relative to the working directory).
+greater than 0``).
+
+Paths: a config read from a file has its relative paths resolved against that file's folder, so a config
+runs the same from any working directory (``resolve_paths``): ``out_dir``, ``model.checkpoint``, the data
+sources' ``path``, ``root``, ``raw_root``, ``depth_root``, ``split_file``, and in ``model.kwargs`` and a
+factory source's ``kwargs`` every string value whose key is ``path``, ``root``, ``dir``, ``file`` or ends in
+``_path``, ``_root``, ``_dir`` or ``_file`` (``cache_dir`` for instance). ``~`` is expanded; absolute paths
+stay. A dict or a ``TrainConfig`` given in Python keeps its paths as given: relative ones are relative to the
+working directory, as everywhere in Python.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Union
 
@@ -26,6 +36,7 @@ __all__ = [
     "ValidationConfig",
     "ConfigError",
     "load_config",
+    "resolve_paths",
 ]
 
 
@@ -237,15 +248,52 @@ def _format(exc: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+_PATH_FIELDS = ("path", "root", "raw_root", "depth_root", "split_file")
+_PATH_KWARG = re.compile(r"^(path|root|dir|file)$|_(path|root|dir|file)$")
+
+
+def _resolve(p: Union[str, Path], base: Path) -> Path:
+    q = Path(p).expanduser()
+    return q if q.is_absolute() else Path(os.path.normpath(base / q))
+
+
+def _resolve_kwargs(kwargs: dict[str, Any], base: Path) -> dict[str, Any]:
+    return {k: (str(_resolve(v, base)) if isinstance(v, str) and v and _PATH_KWARG.search(k) else v)
+            for k, v in kwargs.items()}
+
+
+def _resolve_source(src: Any, base: Path) -> Any:
+    update: dict[str, Any] = {f: _resolve(getattr(src, f), base) for f in _PATH_FIELDS
+                              if getattr(src, f, None) is not None}
+    if isinstance(src, FactoryData):
+        update["kwargs"] = _resolve_kwargs(src.kwargs, base)
+    return src.model_copy(update=update)
+
+
+def resolve_paths(cfg: TrainConfig, base: Union[str, Path]) -> TrainConfig:
+    """``cfg`` with its relative paths (see the module docstring for which) joined to ``base`` (made absolute)."""
+    base = Path(base).expanduser().absolute()
+    m = cfg.model
+    model = m.model_copy(update={"kwargs": _resolve_kwargs(m.kwargs, base),
+                                 "checkpoint": None if m.checkpoint is None else _resolve(m.checkpoint, base)})
+    d = cfg.data
+    data = d.model_copy(update={"train": _resolve_source(d.train, base),
+                                "val": None if d.val is None else _resolve_source(d.val, base)})
+    return cfg.model_copy(update={"model": model, "data": data, "out_dir": _resolve(cfg.out_dir, base)})
+
+
 def load_config(source: Union[str, Path, dict[str, Any], TrainConfig]) -> TrainConfig:
-    """A ``TrainConfig`` from a YAML/JSON file, a dict or a config; ``ConfigError`` lists every problem."""
+    """A ``TrainConfig`` from a YAML/JSON file (its relative paths resolved against the file's folder), a dict
+    or a config (paths as given); ``ConfigError`` lists every problem."""
     if isinstance(source, TrainConfig):
         return source
     name = "config"
+    base: Optional[Path] = None
     if isinstance(source, (str, Path)):
-        path = Path(source)
+        path = Path(source).expanduser()
         if not path.is_file():
-            raise ConfigError(f"no config file {path}")
+            raise ConfigError(f"no config file {path} (tried {path.absolute()})")
+        base = path.absolute().parent
         text = path.read_text()
         name = str(path)
         try:
@@ -262,6 +310,7 @@ def load_config(source: Union[str, Path, dict[str, Any], TrainConfig]) -> TrainC
     if not isinstance(data, dict):
         raise ConfigError(f"{name}: the config must be a mapping of keys, got {type(data).__name__}")
     try:
-        return TrainConfig.model_validate(data)
+        cfg = TrainConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_format(exc, name)) from None
+    return cfg if base is None else resolve_paths(cfg, base)

@@ -73,10 +73,29 @@ _AMP = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 # Building the pieces from the config.
 
 
-def build_dataset(cfg: DatasetConfig) -> Sequence[dict[str, Any]]:
-    """The data set a config section names (an ``patchwrap.evals.datasets`` reader or a factory's), subset by ``indices``."""
+def _require(path: Path, what: str, folder: bool = False) -> None:
+    """A ``ConfigError`` naming the config key and the absolute path tried when ``path`` is not there."""
+    ok = path.is_dir() if folder else path.is_file()
+    if not ok:
+        raise ConfigError(f"{what}: no {'folder' if folder else 'file'} {Path(path).absolute()} (relative paths in a "
+                          "config file are relative to its folder; in a dict, to the working directory)")
+
+
+def build_dataset(cfg: DatasetConfig, where: str = "data") -> Sequence[dict[str, Any]]:
+    """The data set a config section names (an ``patchwrap.evals.datasets`` reader or a factory's), subset by
+    ``indices``; a missing file or folder is a ``ConfigError`` that names ``where`` (the key) and the absolute path."""
     from patchwrap.evals import datasets as d
 
+    if cfg.kind == "manifest":
+        _require(cfg.path / "manifest.json", f"{where}.path")
+    elif cfg.kind == "kitti_eigen":
+        _require(cfg.raw_root, f"{where}.raw_root", folder=True)
+        _require(cfg.depth_root, f"{where}.depth_root", folder=True)
+        _require(cfg.split_file, f"{where}.split_file")
+    elif cfg.kind in ("nyu", "cityscapes"):
+        _require(cfg.root, f"{where}.root", folder=True)
+        if cfg.kind == "nyu" and cfg.split_file is not None:
+            _require(cfg.split_file, f"{where}.split_file")
     if cfg.kind == "manifest":
         ds = d.ManifestDataset(cfg.path)
     elif cfg.kind == "kitti_eigen":
@@ -91,7 +110,7 @@ def build_dataset(cfg: DatasetConfig) -> Sequence[dict[str, Any]]:
     if cfg.indices is not None:
         bad = [i for i in cfg.indices if i >= len(ds)]
         if bad:
-            raise ConfigError(f"data indices {bad} out of range for a data set of {len(ds)} items")
+            raise ConfigError(f"{where}.indices {bad} out of range for a data set of {len(ds)} items")
         ds = _Subset(ds, cfg.indices)
     return ds
 
@@ -127,6 +146,7 @@ def build_adapter(cfg: TrainConfig) -> DepthAdapter:
     if m.encoder_prefixes is not None:
         adapter.encoder_prefixes = tuple(m.encoder_prefixes)
     if m.checkpoint is not None:
+        _require(Path(m.checkpoint), "model.checkpoint")
         report = adapter.load_checkpoint(m.checkpoint, strict=m.strict_checkpoint)
         if not report.ok:
             warnings.warn(str(report), RuntimeWarning, stacklevel=2)
@@ -313,25 +333,11 @@ def _set_train_mode(module: TrainForward, freeze_norm: bool, freeze_encoder: boo
             m.eval()
 
 
-_MASKED = re.compile(r"masking (\d+) patch pixels where the model returned non-finite or non-positive depth")
-
-
-def _pass_on_warnings(caught: Sequence[warnings.WarningMessage]) -> int:
-    """Re-emits every caught warning but PatchWrapper's masking ones; returns the pixels those masked in all."""
-    dropped = 0
-    for w in caught:
-        masked = _MASKED.fullmatch(str(w.message)) if issubclass(w.category, RuntimeWarning) else None
-        if masked:
-            dropped += int(masked.group(1))
-        else:
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
-    return dropped
-
-
 def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, device: torch.device) -> dict[str, float]:
     """``PatchWrapper``'s metrics over the validation set (``patchwrap.evals.metrics.aggregate``) plus
     ``dropped_pixels``: the patch pixels it masked because the model returned non-finite or non-positive depth
-    there, summed over the images and reported in one RuntimeWarning. Every other warning is passed on."""
+    there (``PatchWrapper.masked_pixels``), summed over the images and reported in one RuntimeWarning; every other
+    warning passes as it is."""
     from patchwrap.evals.metrics import aggregate, depth_metrics
     from patchwrap.wrapper import PatchWrapper
 
@@ -344,20 +350,18 @@ def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, dev
     if method == "warp" and focal is not None and adapter.constraints.render_focal is None:
         opts["focal"] = focal
     dtype = {"bf16": "bfloat16", "fp16": "float16"}.get(cfg.precision)
-    caught: list[warnings.WarningMessage] = []
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.filterwarnings("always", message=_MASKED.pattern, category=RuntimeWarning)
-            wrapper = PatchWrapper(adapter, dtype=dtype, invalid_depth="mask", **opts)
-            rows = []
-            n = len(dataset) if v.max_images is None else min(v.max_images, len(dataset))
-            for i in range(n):
-                item = dataset[i]
-                pred = wrapper.predict(item["image"], item["K"])
-                rows.append(depth_metrics(pred.depth, item["depth"], pred.valid, min_depth=v.min_depth,
-                                          max_depth=v.max_depth, crop=v.crop))
-    finally:
-        dropped = _pass_on_warnings(caught)
+    with warnings.catch_warnings():
+        # counted below and reported once per validation (the wrapper would warn once per wrapper)
+        warnings.filterwarnings("ignore", message="masking .* patch pixels", category=RuntimeWarning)
+        wrapper = PatchWrapper(adapter, dtype=dtype, invalid_depth="mask", **opts)
+        rows = []
+        n = len(dataset) if v.max_images is None else min(v.max_images, len(dataset))
+        for i in range(n):
+            item = dataset[i]
+            pred = wrapper.predict(item["image"], item["K"])
+            rows.append(depth_metrics(pred.depth, item["depth"], pred.valid, min_depth=v.min_depth,
+                                      max_depth=v.max_depth, crop=v.crop))
+    dropped = wrapper.masked_pixels
     if dropped:
         warnings.warn(f"validation dropped {dropped} patch pixels with non-finite or non-positive depth",
                       RuntimeWarning, stacklevel=2)
@@ -722,7 +726,8 @@ def _finish(run: _Run) -> Path:
         _write_csv(out / "train_log.csv", state["log"])
         log = state["log"]
         write_json(out / "summary.json", {
-            "steps": state["step"], "epochs": state["epoch"], "processes": run.d.world,
+            "steps": state["step"], "epochs": state["epoch"], "total_steps": run.total_steps,
+            "processes": run.d.world,
             "seconds_per_step": state["step_seconds"][0] / max(1, state["step_seconds"][1]),
             "first_loss": log[0]["loss"] if log else None, "last_loss": log[-1]["loss"] if log else None,
             "skipped_batches": state["skipped"], "best": state["best"],
@@ -730,6 +735,92 @@ def _finish(run: _Run) -> Path:
     run.d.barrier()
     best = out / "best.safetensors"
     return best if best.is_file() else final
+
+
+# ---------------------------------------------------------------------------------------------
+# Resuming with a changed config.
+
+#: Keys that may differ on ``--resume``: where the run lives and how it reports, none of which changes the weights.
+RESUME_FREE_KEYS = ("out_dir", "progress", "log_every", "num_workers", "keep_checkpoints", "checkpoint_every")
+#: The run's length: on ``--resume`` these may change when the run grows longer (never shorter).
+RESUME_LENGTH_KEYS = ("steps", "epochs")
+_PATH_LEAF = re.compile(r"^(path|root|dir|file|checkpoint|out_dir|raw_root|depth_root|split_file)$|_(path|root|dir|file)$")
+
+
+def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, dict) and value:
+        out: dict[str, Any] = {}
+        for k, v in value.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: value}
+
+
+def _same_leaf(key: str, old: Any, new: Any) -> bool:
+    if old == new:
+        return True
+    # a path written relative in one config and absolute in the other (relative: to the working directory)
+    return (isinstance(old, str) and isinstance(new, str) and bool(_PATH_LEAF.search(key.rsplit(".", 1)[-1]))
+            and os.path.abspath(old) == os.path.abspath(new))
+
+
+_ABSENT = "(not set)"
+
+
+def config_changes(saved: dict[str, Any], cfg: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """The dotted keys whose value differs between a saved config (``config.json``'s ``config``) and ``cfg``:
+    ``{key: (old, new)}``; a key only one side has is ``(not set)`` on the other."""
+    old = _flatten(saved)
+    new = _flatten(json.loads(json.dumps(cfg.model_dump(mode="json", fallback=repr), default=repr)))
+    return {k: (old.get(k, _ABSENT), new.get(k, _ABSENT)) for k in sorted(set(old) | set(new))
+            if not _same_leaf(k, old.get(k, _ABSENT), new.get(k, _ABSENT))}
+
+
+def _describe(changes: dict[str, tuple[Any, Any]]) -> str:
+    return "; ".join(f"{k}: {json.dumps(a, default=repr)} -> {json.dumps(b, default=repr)}" for k, (a, b) in changes.items())
+
+
+def _saved_run(cfg: TrainConfig, out: Path, world: int) -> Optional[dict[str, Any]]:
+    """The ``config.json`` of the run in ``out`` after checking that ``cfg`` may resume it (see ``train``); None
+    when there is none (a run from before config.json, or checkpoints copied without it)."""
+    path = out / "config.json"
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    changes = {k: v for k, v in config_changes(saved.get("config", {}), cfg).items()
+               if k.split(".", 1)[0] not in RESUME_FREE_KEYS}
+    refused = {k: v for k, v in changes.items() if k not in RESUME_LENGTH_KEYS}
+    if saved.get("processes", world) != world:
+        refused["processes"] = (saved["processes"], world)
+    if refused:
+        raise ConfigError(f"cannot resume {out}: the config differs from the run's ({path}) in {len(refused)} key(s): "
+                          f"{_describe(refused)}. --resume goes on with the same config, or with a larger "
+                          f"{' / '.join(RESUME_LENGTH_KEYS)}; choose another out_dir for a new run")
+    saved["length_changes"] = {k: v for k, v in changes.items() if k in RESUME_LENGTH_KEYS}
+    return saved
+
+
+def _check_length(saved: Optional[dict[str, Any]], out: Path, total_steps: int, steps_per_epoch: int) -> Optional[int]:
+    """The saved run's length when ``cfg`` makes it longer; None when it is unchanged. A shorter run is refused."""
+    if saved is None or "total_steps" not in saved:
+        return None
+    old_total, old_per_epoch = int(saved["total_steps"]), int(saved.get("steps_per_epoch", steps_per_epoch))
+    if old_per_epoch != steps_per_epoch:
+        raise ConfigError(f"cannot resume {out}: an epoch now has {steps_per_epoch} optimiser steps, the run had "
+                          f"{old_per_epoch}")
+    if total_steps < old_total:
+        raise ConfigError(f"cannot resume {out}: it would shrink from {old_total} to {total_steps} optimiser steps "
+                          f"({_describe(saved['length_changes'])}); a resumed run can only be made longer")
+    return old_total if total_steps > old_total else None
+
+
+def _reschedule(scheduler: torch.optim.lr_scheduler.LambdaLR, optimizer: torch.optim.Optimizer) -> None:
+    """Sets the learning rates of the next step from the (new) schedule at the resumed step."""
+    t = scheduler.last_epoch
+    lrs = [base * f(t) for base, f in zip(scheduler.base_lrs, scheduler.lr_lambdas)]
+    for g, lr in zip(optimizer.param_groups, lrs):
+        g["lr"] = lr
+    scheduler._last_lr = lrs
 
 
 def train(config: Union[str, Path, dict[str, Any], TrainConfig], *, resume: bool = False) -> Path:
@@ -740,6 +831,24 @@ def train(config: Union[str, Path, dict[str, Any], TrainConfig], *, resume: bool
     stopped (same weights, optimiser, schedule, data position and RNG: on a CPU the result equals an
     uninterrupted run bit for bit); without a checkpoint it starts from the beginning. Without
     ``resume`` an ``out_dir`` that already holds checkpoints is refused.
+
+    On resume the config is compared with the run's (``out_dir/config.json``), key by key:
+
+    - ``steps`` and ``epochs`` may change when the run grows longer: it goes on to the new length, and
+      ``config.json`` (``total_steps``, ``length_history``) and ``summary.json`` record it. A shorter run is refused.
+    - The keys of ``RESUME_FREE_KEYS`` (``out_dir``, ``progress``, ``log_every``, ``num_workers``,
+      ``keep_checkpoints``, ``checkpoint_every``) may change: they do not change the weights.
+    - Any other change (learning rate, data, model, patches, ...), or another number of processes, is a
+      ``ConfigError`` listing each changed key as ``key: old -> new``.
+
+    The schedule of a grown run is the new length's, from the resumed step on: step t (t >= the resumed
+    step) gets the factor a run started with the new length gets at step t, and the steps before keep the
+    old length's. For ``step`` and ``constant`` (which do not depend on the length) the grown run thus
+    equals a run started with the new length, when the old one ended at an epoch's end; for ``poly`` and
+    ``cosine`` the rate jumps up at the resumed step (near 0 at the old end, the new schedule's value
+    there). Keeping the old schedule instead would train the added steps at ``end_factor`` (0 by default),
+    that is not at all. A run that ended inside an epoch (``steps`` not a multiple of an epoch) closed that
+    epoch (its metrics row, validation and checkpoint): the grown run goes on with the next epoch.
     """
     cfg = load_config(config)
     d, device = _init_distributed(cfg.device)
@@ -756,13 +865,14 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
     if previous is not None and not resume:
         raise ConfigError(f"{out} already holds checkpoints ({previous.name}): pass --resume to continue that run, "
                           "or choose another out_dir")
+    saved = _saved_run(cfg, out, d.world) if resume and previous is not None else None
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     random.seed(cfg.seed)
 
     adapter = _trainable_adapter(cfg, device)
-    train_set = build_dataset(cfg.data.train)
-    val_set = build_dataset(cfg.data.val) if cfg.data.val is not None else None
+    train_set = build_dataset(cfg.data.train, "data.train")
+    val_set = build_dataset(cfg.data.val, "data.val") if cfg.data.val is not None else None
     patches, size, focal = _training_patches(cfg, adapter, train_set)
     transform = plan_model_input(size, adapter.constraints)
     loss_fn = build_loss(cfg.loss, adapter)
@@ -773,6 +883,7 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
     sampler = torch.utils.data.DistributedSampler(patches, num_replicas=d.world, rank=d.rank, shuffle=True,
                                                   seed=cfg.seed, drop_last=True)
     steps_per_epoch, total_steps = _count_steps(cfg, len(sampler), len(patches), len(train_set), d.world)
+    grown_from = _check_length(saved, out, total_steps, steps_per_epoch)
     scheduler, scaler = _build_schedule(cfg, optimizer, total_steps, steps_per_epoch, device)
     module = TrainForward(adapter, transform).to(device)
     net: nn.Module = module
@@ -782,8 +893,12 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
     state = _new_progress()
     if resume and previous is not None:
         state = _load_checkpoint(previous, adapter, optimizer, scheduler, scaler, device)
+        if grown_from is not None:
+            _reschedule(scheduler, optimizer)
         if d.main:
-            print(f"resuming from {previous} (step {state['step']} of {total_steps})", flush=True)
+            longer = "" if grown_from is None else (f"; {_describe(saved['length_changes'])}: the run grows from "
+                                                    f"{grown_from} to {total_steps} steps")
+            print(f"resuming from {previous} (step {state['step']} of {total_steps}{longer})", flush=True)
     elif resume and d.main:
         print(f"no checkpoint in {out}: starting from the beginning", flush=True)
     losses = _LossAccumulator(d, device, *state.pop("epoch_loss", (0.0, 0)))
@@ -791,12 +906,18 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
     metadata = {"patchwrap.adapter": cfg.model.adapter, "patchwrap.factory": cfg.model.factory,
                 "patchwrap.kwargs": json.dumps(cfg.model.kwargs, default=repr), "patchwrap.method": cfg.patches.method,
                 "patchwrap.patch_size": json.dumps(list(size)), "patchwrap.focal": json.dumps(focal)}
+    history = [] if saved is None else list(saved.get("length_history", []))
+    if grown_from is not None:
+        history.append({"at_step": state["step"], "from_total_steps": grown_from, "to_total_steps": total_steps,
+                        **{k: {"old": a, "new": b} for k, (a, b) in saved["length_changes"].items()}})
+    d.barrier()  # every process has read the old config.json
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "config.json", {"config": cfg.model_dump(mode="json", fallback=repr), "patch_size": list(size),
                                          "focal": focal, "loss": repr(loss_fn), "total_steps": total_steps,
                                          "steps_per_epoch": steps_per_epoch, "processes": d.world,
-                                         "global_batch": cfg.batch_size * d.world * cfg.accumulate})
+                                         "global_batch": cfg.batch_size * d.world * cfg.accumulate,
+                                         "length_history": history})
     from tqdm import tqdm
 
     bar = tqdm(total=total_steps, initial=state["step"], desc="finetune", unit="step", dynamic_ncols=True,

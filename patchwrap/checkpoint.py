@@ -9,6 +9,7 @@ loader passes strict=False and hides them).
 from __future__ import annotations
 
 import os
+import pickle
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -86,13 +87,22 @@ def read_state_dict(path: Any, *, wrappers: Sequence[str] = ("model_state_dict",
     containers; pass False only for a file you trust.
     """
     p = _local_path(path)
+    _check_format(p)
     if p.suffix == ".safetensors":
-        state: Any = _read_safetensors(p)
+        try:
+            state: Any = _read_safetensors(p)
+        except Exception as exc:
+            raise ValueError(f"cannot read checkpoint {p}: a damaged or truncated .safetensors file ({exc})") from None
     else:
         try:
             state = torch.load(p, map_location="cpu", weights_only=weights_only)
         except Exception as exc:
-            hint = " (it holds pickled objects: pass weights_only=False if you trust the file)" if weights_only else ""
+            refused = weights_only and isinstance(exc, pickle.UnpicklingError) and "weights_only" in str(exc)
+            hint = (" (it holds pickled objects other than tensors: from Python, pass weights_only=False to "
+                    "read_state_dict or load_checkpoint if you trust the file)") if refused else ""
+            if not refused:
+                first = str(exc).split(". ")[0].strip() or type(exc).__name__
+                raise ValueError(f"cannot read checkpoint {p}: a damaged or truncated torch file ({first})") from None
             raise ValueError(f"cannot read checkpoint {p}: {exc}{hint}") from None
     for key in wrappers:
         if isinstance(state, Mapping) and key in state and isinstance(state[key], Mapping):
@@ -108,6 +118,32 @@ def read_state_dict(path: Any, *, wrappers: Sequence[str] = ("model_state_dict",
                 break
         out[k] = v
     return out
+
+
+def _not_a_checkpoint(p: Path, why: str) -> ValueError:
+    return ValueError(f"not a checkpoint (.pth/.safetensors) file: {p} ({why})")
+
+
+def _check_format(p: Path) -> None:
+    """Refuse, in words, a file that is neither a torch checkpoint (a zip archive, or a legacy pickle) nor a
+    .safetensors file (an 8-byte header length, then a JSON header), whatever its suffix says."""
+    size = p.stat().st_size
+    if size == 0:
+        raise _not_a_checkpoint(p, "the file is empty")
+    with open(p, "rb") as fh:
+        head = fh.read(9)
+    if p.suffix == ".safetensors":
+        n = int.from_bytes(head[:8], "little") if len(head) >= 8 else 0
+        if len(head) < 9 or head[8:9] != b"{":
+            raise _not_a_checkpoint(p, "no safetensors header")
+        if 8 + n > size:
+            raise _not_a_checkpoint(p, f"truncated: its header claims {n} bytes of a {size}-byte file")
+        return
+    if head[:4] == b"PK\x03\x04" or head[:1] == b"\x80":
+        return  # a zip archive (torch.save since 1.6) or a pickle (protocol 2+, the legacy format)
+    if len(head) >= 9 and head[8:9] == b"{":
+        raise _not_a_checkpoint(p, "it reads like a .safetensors file: rename it to end in .safetensors")
+    raise _not_a_checkpoint(p, "neither a torch zip archive nor a pickle")
 
 
 def _read_safetensors(p: Path) -> dict[str, torch.Tensor]:

@@ -147,6 +147,19 @@ def _parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _batch_size(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    return _positive_int(text)
+
+
+def _max_pixels(text: str) -> int | str | None:
+    t = text.strip().lower()
+    if t in ("auto", "none"):
+        return None if t == "none" else "auto"
+    return _positive_int(text)
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -406,7 +419,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--padding", type=float, default=0.0, help="extra overlap between patches, as a fraction")
     p.add_argument("--rotation", choices=["upright", "paper"], default="upright",
                    help="patch camera rotation: upright (no roll) or the paper's")
-    p.add_argument("--batch-size", type=_positive_int, default=16, help="patches per model call")
+    p.add_argument("--batch-size", type=_batch_size, default="auto",
+                   help="patches per model call, or auto: as many as keep a call under 2 Mpx of network input")
+    p.add_argument("--max-patch-pixels", type=_max_pixels, default="auto",
+                   help="largest patch the planner may choose: auto (the adapter's training pixel count, else "
+                        "0.5 Mpx), a pixel count, or none (no bound)")
+    p.add_argument("--invalid-depth", choices=["raise", "mask"], default="raise",
+                   help="non-finite or non-positive model depth: raise an error, or mask those pixels with a warning")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="read a .pth/.ckpt checkpoint that holds pickled objects besides tensors (only for a file "
+                        "you trust: unpickling runs code)")
     p.add_argument("--device", type=_parse_device, default=None,
                    help="torch device (cpu, cuda, cuda:1, ...); default: where the model is")
     p.add_argument("--out", type=Path, default=Path("outputs/predict"), help="output folder")
@@ -439,7 +461,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--min-depth", type=float, default=1e-3, help="smallest ground-truth depth scored, metres")
     e.add_argument("--max-depth", type=float, default=80.0, help="largest ground-truth depth scored, metres")
     e.add_argument("--figures", type=int, default=2, help="images that get a qualitative figure")
-    e.add_argument("--batch-size", type=_positive_int, default=16, help="patches per model call")
+    e.add_argument("--batch-size", type=_batch_size, default="auto",
+                   help="patches per model call, or auto: as many as keep a call under 2 Mpx of network input")
+    e.add_argument("--max-patch-pixels", type=_max_pixels, default="auto",
+                   help="largest patch the planner may choose: auto (the adapter's training pixel count, else "
+                        "0.5 Mpx), a pixel count, or none (no bound)")
+    e.add_argument("--invalid-depth", choices=["raise", "mask"], default="raise",
+                   help="non-finite or non-positive model depth: raise an error, or mask those pixels with a warning")
+    e.add_argument("--trust-pickle", action="store_true",
+                   help="read a .pth/.ckpt checkpoint that holds pickled objects besides tensors (only for a file "
+                        "you trust: unpickling runs code)")
     e.add_argument("--device", type=_parse_device, default=None,
                    help="torch device (cpu, cuda, cuda:1, ...); default: where the model is")
     e.add_argument("--out", type=Path, default=Path("outputs/eval"), help="output folder")
@@ -512,7 +543,7 @@ def _wrapper(args: argparse.Namespace) -> PatchWrapper:
 
     options = dict(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches, focal=args.focal,
                    rows=args.rows, padding=args.padding, rotation=args.rotation, batch_size=args.batch_size,
-                   device=args.device)
+                   device=args.device, max_patch_pixels=args.max_patch_pixels, invalid_depth=args.invalid_depth)
     try:  # the options alone (the model's own constraints are checked when the wrapper is built)
         check_layout_options(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches,
                              focal=args.focal, rows=args.rows, padding=args.padding, rotation=args.rotation,
@@ -541,7 +572,7 @@ def _wrapper(args: argparse.Namespace) -> PatchWrapper:
     wrapper = PatchWrapper.from_adapter(args.adapter, model, **options)
     if args.checkpoint is not None:
         # the wrapper plans from the adapter's current constraints: a checkpoint may carry its training focal
-        print(wrapper.model.load_checkpoint(args.checkpoint))
+        print(wrapper.model.load_checkpoint(args.checkpoint, weights_only=not args.trust_pickle))
     return wrapper
 
 

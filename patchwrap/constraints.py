@@ -19,6 +19,9 @@ class InputConstraints(BaseModel):
       rescales it by f_effective / canonical_focal exactly once. It does not constrain f'.
     - ``aspect_range``: (min, max) of W / H, or None.
     - ``pixel_range``: (min, max) of h * w, or None.
+    - ``pixel_budget``: the pixel count (h * w) the model was trained at, or None; when no ``patch_size`` is
+      given, the planner keeps patches at or under it (and may lower f' to cover the image with them). An
+      explicit ``patch_size`` or ``max_patch_pixels`` overrides it.
     - ``input_size``: a fixed (h, w) the network needs (inputs are resized keeping aspect and padded).
     - ``pad_value``: RGB in [0, 1] written where an input must be padded.
     - ``camera_input``: whether the network uses the patch K.
@@ -41,6 +44,7 @@ class InputConstraints(BaseModel):
     canonical_focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
     aspect_range: Optional[tuple[float, float]] = None
     pixel_range: Optional[tuple[int, int]] = None
+    pixel_budget: Optional[int] = Field(None, ge=1)
     input_size: Optional[tuple[int, int]] = None
     pad_value: tuple[float, float, float] = (0.0, 0.0, 0.0)
     camera_input: bool = False

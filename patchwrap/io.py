@@ -17,19 +17,39 @@ __all__ = ["atomic_write", "write_depth_png", "write_json", "write_npy", "colori
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
-    """Call ``write(tmp_path)`` then move the finished file onto ``path``: readers never see half a file."""
+    """Call ``write(tmp_path)`` then move the finished file onto ``path``: readers never see half a file.
+
+    The file gets the mode a plain ``open(path, "w")`` would give it, 0o666 & ~umask (``tempfile`` creates
+    its files 0o600).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def _umask() -> int:
+    """The process umask: from /proc where Linux gives it, else by setting it and putting it back (Python
+    has no plain getter)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def _imwrite(image: np.ndarray) -> Callable[[str], None]:

@@ -7,9 +7,10 @@ K, R, H float64 3x3 with R = R_patch_from_image and H = K_patch R K_image^-1 (im
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Literal, Optional, Union
 
 import cv2
 import numpy as np
@@ -29,7 +30,7 @@ from .geometry import (
 from .model_input import plan_model_input
 
 __all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "admissible", "coverage_mask",
-           "enclosed_holes"]
+           "enclosed_holes", "input_scale", "DEFAULT_MAX_PATCH_PIXELS"]
 
 Method = Literal["warp", "crop", "full"]
 
@@ -38,6 +39,9 @@ DEFAULT_ASPECTS = (1.0, 1.25, 1.5, 1.75, 2.0)
 PREFERRED_ASPECT = 1.5
 #: Layouts whose coverage is within this of the best are equivalent; ties go to f' = f, then aspect 1.5.
 COVERAGE_TOLERANCE = 0.005
+#: Pixels per patch when nothing else bounds the patch (no ``pixel_budget``, ``pixel_range`` or ``input_size``
+#: in the constraints, no ``patch_size``): ``max_patch_pixels="auto"`` plans under it and warns when it binds.
+DEFAULT_MAX_PATCH_PIXELS = 500_000
 _ROW_SAMPLES = 129
 _MAX_PATCHES_PER_ROW = 256
 #: Shapes whose row is searched after ranking at the default row.
@@ -79,7 +83,10 @@ class PatchCamera:
 class PatchLayout:
     """The patch cameras of one image: what extraction and merging read.
 
-    ``coverage`` is the fraction of image pixels at least one patch sees.
+    ``coverage`` is the fraction of image pixels at least one patch sees. ``model_view`` = (resized,
+    input_size, focal): what the network sees of each patch, when that is not the patch itself (the whole
+    image resized to the render focal for ``method="full"``, a fixed input size, padding to the stride).
+    ``notes``: what the planner decided for the caller to know (a default pixel bound that applied).
     """
 
     image_size: tuple[int, int]
@@ -89,6 +96,8 @@ class PatchLayout:
     rotation: Rotation = "upright"
     padding: float = 0.0
     coverage: float = field(default=float("nan"))
+    model_view: Optional[tuple[tuple[int, int], tuple[int, int], float]] = None
+    notes: tuple[str, ...] = ()
 
     def __len__(self) -> int:
         return len(self.patches)
@@ -116,11 +125,29 @@ class PatchLayout:
         return torch.as_tensor(np.stack([p.H for p in self.patches]), dtype=dtype, device=device)
 
     def describe(self) -> str:
+        """One line on what the model saw: patches, their size and focal, and any resize or padding on the way in."""
         h, w = self.patch_size
-        return (
-            f"{self.method} layout: {len(self)} patches of {h}x{w} at f'={self.focal:.1f} "
-            f"covering {100 * self.coverage:.1f}% of the {self.image_size[0]}x{self.image_size[1]} image"
-        )
+        H_img, W_img = self.image_size
+        seen = ""
+        if self.model_view is not None:
+            (hr, wr), (hi, wi), f_in = self.model_view
+            resized = (hr, wr) != (h, w)
+            padded = (hi, wi) != (hr, wr)
+            parts = []
+            if resized:
+                parts.append(f"resized to {hr}x{wr} at f'={f_in:.1f}")
+            if padded:
+                parts.append(f"padded to {hi}x{wi}")
+            if parts:
+                each = "" if self.method == "full" or len(self) == 1 else "each "
+                seen = f", {each}{' and '.join(parts)} for the model"
+        if self.method == "full":
+            if not seen:
+                seen = f" at f'={self.focal:.1f}"
+            return f"full layout: 1 patch: the whole {H_img}x{W_img} image{seen}"
+        n = len(self)
+        return (f"{self.method} layout: {n} {'patch' if n == 1 else 'patches'} of {h}x{w} at f'={self.focal:.1f}"
+                f"{seen} covering {100 * self.coverage:.1f}% of the {H_img}x{W_img} image")
 
 
 def make_patch(
@@ -394,23 +421,33 @@ def _round_to(v: float, stride: int) -> int:
 def _candidate_shapes(
     K_image: np.ndarray, image_size: tuple[int, int], c: InputConstraints, method: Method,
     patch_size: Optional[tuple[int, int]], focal: Optional[float], rotation: Rotation, rows: int = 1,
+    budget: Optional[int] = None, over: Optional[list[int]] = None, budget_focals: str = "free",
 ) -> list[_Shape]:
+    """The (size, focal) pairs the planner scores. ``budget``: at most that many pixels per patch (sizes
+    above it are left out, their pixel counts appended to ``over``; sizes at the budget are added), with f'
+    searched too where nothing fixes it (``budget_focals``: "free", "lower" only f' <= f, "none" f' = f)."""
     f_img = float(K_image[1, 1])
+    H_img, W_img = image_size
     if method == "crop":
         focals = [f_img]
     elif focal is not None:
         focals = [float(focal)]
     elif c.render_focal is not None:
         focals = [c.render_focal]
-    elif c.pixel_range is not None or c.input_size is not None:
-        focals = [f_img * s for s in (0.625, 0.8, 1.0, 1.25, 1.6)]
+    elif c.pixel_range is not None or c.input_size is not None or (budget is not None and budget_focals != "none"):
+        scales = {0.625, 0.8, 1.0, 1.25, 1.6}
+        if budget is not None and budget_focals == "lower" and c.pixel_range is None and c.input_size is None:
+            scales = {0.625, 0.8, 1.0}
+        if budget is not None:
+            # the focals at which one to three patches of the budget hold as many pixels as the image
+            scales |= {min(1.6, max(0.05, round(math.sqrt(k * budget / (H_img * W_img)), 3))) for k in (1, 2, 3)}
+        focals = [f_img * s for s in sorted(scales) if budget_focals != "lower" or s <= 1.0]
     else:
         focals = [f_img]
     if patch_size is None and c.input_size is not None and c.render_focal is not None and method == "warp":
         patch_size = c.input_size  # any other size would be resized and change the focal the model sees
     if patch_size is not None:
         return [_Shape(method, patch_size, f, rotation) for f in focals]
-    H_img, W_img = image_size
     fy, fx = float(K_image[1, 1]), float(K_image[0, 0])
     cy, cx = float(K_image[1, 2]), float(K_image[0, 2])
     vfov = math.atan((cy + 0.5) / fy) + math.atan((H_img - 0.5 - cy) / fy)
@@ -435,10 +472,21 @@ def _candidate_shapes(
             continue
         hs = sorted({_round_to(h_max * t, stride) for t in np.linspace(0.4 / rows, 1.0, 13)})
         sizes = [(h, _round_to(h * a, stride)) for h in hs if h <= h_max for a in aspects]
+        if budget is not None:
+            for a in aspects:  # the largest patch of each aspect under the budget
+                h = int(math.sqrt(budget / a)) // stride * stride
+                w = int(budget / h) // stride * stride if h >= stride else 0
+                w = min(w, _round_to(h * a, stride))
+                if stride <= h <= h_max and w >= stride:
+                    sizes.append((h, w))
         if c.input_size is not None and c.input_size[0] <= h_max:
             sizes.append(tuple(c.input_size))  # rendered at the input size: no resize
         for h, w in dict.fromkeys(sizes):
             if w <= w_max and not c.size_violations((h, w)):
+                if budget is not None and h * w > budget:
+                    if over is not None:
+                        over.append(h * w)
+                    continue
                 shapes.append(_Shape(method, (h, w), f, rotation))
     return shapes
 
@@ -455,6 +503,7 @@ def plan_layout(
     rows: int = 1,
     padding: float = 0.0,
     rotation: Rotation = "upright",
+    max_patch_pixels: Union[int, Literal["auto"], None] = "auto",
 ) -> PatchLayout:
     """Plan the patch cameras for an image of ``image_size`` = (H, W) seen by ``K``.
 
@@ -464,8 +513,54 @@ def plan_layout(
     ``render_focal``; h and w within the constraints; the row; n) is searched for the largest
     covered area; n is the smallest count whose adjacent footprints overlap along the row.
     ``method="full"`` is one patch, the whole image.
+
+    ``max_patch_pixels`` bounds the pixels of a planned patch when ``patch_size`` is None: ``"auto"`` uses
+    the constraints' ``pixel_budget``; with none, and no ``pixel_range`` or ``input_size`` either, it uses
+    ``DEFAULT_MAX_PATCH_PIXELS`` (0.5 Mpx) and warns when that bound changed the layout. A number sets the
+    bound; None lifts it. Under a bound and with f' free the planner may lower f' to cover the image.
     """
-    from .validation import check_intrinsics, check_layout_args
+    layout = _plan_layout(image_size, K, constraints=constraints, method=method, patch_size=patch_size,
+                          num_patches=num_patches, focal=focal, rows=rows, padding=padding, rotation=rotation,
+                          max_patch_pixels=max_patch_pixels)
+    for note in layout.notes:
+        warnings.warn(note, UserWarning, stacklevel=2)
+    return layout
+
+
+def input_scale(method: Method, K_image: np.ndarray, constraints: InputConstraints) -> float:
+    """Resize factor before the network: warp patches are rendered at the render focal already; the
+    whole image (``method="full"``) is resized so that its focal becomes the render focal."""
+    if method == "full" and constraints.render_focal is not None:
+        return constraints.render_focal / float(K_image[1, 1])
+    return 1.0
+
+
+def _model_view(layout: PatchLayout, c: InputConstraints) -> Optional[tuple[tuple[int, int], tuple[int, int], float]]:
+    tf = plan_model_input(layout.patch_size, c, input_scale(layout.method, layout.K, c))
+    if tf.is_identity:
+        return None
+    return tf.resized, tf.input_size, tf.scale[0] * layout.patches[0].focal
+
+
+def _budget(c: InputConstraints, max_patch_pixels, patch_size, method: Method) -> tuple[Optional[int], bool]:
+    """(pixel bound of a planned patch or None, whether it is the default one that warns when it binds)."""
+    if patch_size is not None or method == "full" or max_patch_pixels is None:
+        return None, False
+    if max_patch_pixels != "auto":
+        return int(max_patch_pixels), False
+    if c.pixel_budget is not None:
+        return c.pixel_budget, False
+    if c.pixel_range is not None or c.input_size is not None:
+        return None, False
+    return DEFAULT_MAX_PATCH_PIXELS, True
+
+
+def _plan_layout(
+    image_size, K, *, constraints=None, method: Method = "warp", patch_size=None, num_patches=None, focal=None,
+    rows: int = 1, padding: float = 0.0, rotation: Rotation = "upright", max_patch_pixels="auto",
+) -> PatchLayout:
+    """plan_layout without warnings: what it would warn about is in the layout's ``notes``."""
+    from .validation import check_intrinsics, check_intrinsics_fit, check_layout_args, check_max_patch_pixels
 
     K_image = check_intrinsics(K, "K")
     c = constraints if constraints is not None else InputConstraints()
@@ -473,12 +568,26 @@ def plan_layout(
         image_size=image_size, method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
         rows=rows, padding=padding, rotation=rotation, constraints=c,
     )
+    max_patch_pixels = check_max_patch_pixels(max_patch_pixels)
+    check_intrinsics_fit(K_image, image_size, "K")
     if method == "full":
         H_img, W_img = image_size
         patch = make_patch(K_image, ((W_img - 1) / 2, (H_img - 1) / 2), image_size, method="crop")
-        return PatchLayout(image_size, K_image, (patch,), "full", rotation, 0.0, 1.0)
+        layout = PatchLayout(image_size, K_image, (patch,), "full", rotation, 0.0, 1.0)
+        object.__setattr__(layout, "model_view", _model_view(layout, c))
+        return layout
 
-    shapes = _candidate_shapes(K_image, image_size, c, method, patch_size, focal, rotation, rows)
+    budget, default_budget = _budget(c, max_patch_pixels, patch_size, method)
+    over: list[int] = []
+    if default_budget:
+        # the default bound keeps f' = f unless it binds there: then f' may be lowered to cover the image
+        shapes = _candidate_shapes(K_image, image_size, c, method, patch_size, focal, rotation, rows, budget, over,
+                                   "none")
+        if over:
+            shapes = _candidate_shapes(K_image, image_size, c, method, patch_size, focal, rotation, rows, budget, [],
+                                       "lower")
+    else:
+        shapes = _candidate_shapes(K_image, image_size, c, method, patch_size, focal, rotation, rows, budget, over)
     step = max(1, min(image_size) // 48)
     grid = _grid(image_size, step)
     f_img = float(K_image[1, 1])
@@ -488,7 +597,6 @@ def plan_layout(
         if centers is None:
             continue
         cov = _coverage(K_image, shape, centers, grid)
-        h, w = shape.size
         scored.append((cov, shape, centers))
     if not scored:
         raise ValueError(_no_footprint_message(image_size, K_image, shapes, padding, method))
@@ -505,8 +613,19 @@ def plan_layout(
     _, _, shape, centers = min(pool, key=lambda s: (s[1], -s[0]))
     patches = tuple(make_patch(K_image, (cx_, cy_), shape.size, method=method, focal=shape.focal, rotation=rotation)
                     for cx_, cy_ in centers)
-    layout = PatchLayout(image_size, K_image, patches, method, rotation, float(padding))
-    object.__setattr__(layout, "coverage", float(coverage_mask(layout).mean()))
+    notes: tuple[str, ...] = ()
+    if default_budget and over:
+        h, w = shape.size
+        notes = (f"no constraint bounds the patch size, so patches were kept to at most {budget:,} pixels "
+                 f"(DEFAULT_MAX_PATCH_PIXELS; this layout: {h}x{w} = {h * w:,} pixels at f'={shape.focal:.1f}, where "
+                 f"patches of up to {max(over):,} pixels were possible): pass max_patch_pixels=None to lift the bound, "
+                 "a pixel count to set it, patch_size, or constraints with a pixel_budget",)
+    layout = PatchLayout(image_size, K_image, patches, method, rotation, float(padding), notes=notes)
+    # every pixel up to about 1 Mpx, a regular sample of them above (a full-resolution mask of an 8000x8000
+    # image took over a minute and 1.5 GB)
+    cov_step = max(1, int(math.sqrt(image_size[0] * image_size[1] / 1e6)))
+    object.__setattr__(layout, "coverage", float(coverage_mask(layout, cov_step).mean()))
+    object.__setattr__(layout, "model_view", _model_view(layout, c))
     return layout
 
 

@@ -17,6 +17,8 @@ __all__ = [
     "check_layout_args",
     "check_layout_options",
     "check_image",
+    "check_intrinsics_fit",
+    "check_max_patch_pixels",
     "METHODS",
     "ROTATIONS",
 ]
@@ -38,6 +40,28 @@ def check_intrinsics(K: Any, name: str = "K") -> np.ndarray:
         return Intrinsics.from_matrix(M).numpy()
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: {exc}") from None
+
+
+def check_intrinsics_fit(K: np.ndarray, image_size: tuple[int, int], name: str = "K") -> None:
+    """Refuse a camera that cannot belong to an image of ``image_size`` = (H, W): its principal point must lie
+    in the image, [-0.5, W - 0.5] x [-0.5, H - 0.5] (pixel centres at integers); a K given for another image
+    size (a 10x10 image with KITTI's K) fails here rather than as a planner error or a silent full-image run."""
+    H, W = int(image_size[0]), int(image_size[1])
+    for axis, c, extent in (("cx", float(K[0, 2]), W), ("cy", float(K[1, 2]), H)):
+        if not (-0.5 <= c <= extent - 0.5):
+            side = "W" if axis == "cx" else "H"
+            raise ValueError(f"{name} does not match an image of {W} x {H} (W x H): {axis} = {c:.1f} lies outside "
+                             f"[-0.5, {side}-0.5] = [-0.5, {extent - 0.5:g}]; give the K of this image (a resized or "
+                             "cropped image needs Intrinsics.scaled / .cropped)")
+
+
+def check_max_patch_pixels(value: Any, name: str = "max_patch_pixels") -> Any:
+    """``"auto"``, None (no bound) or a positive pixel count."""
+    if value is None or value == "auto":
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be 'auto', None (no bound) or a positive pixel count, got {value!r}")
+    return int(value)
 
 
 def check_intrinsics_batch(K: Any, batch: int, name: str = "K") -> list[np.ndarray]:

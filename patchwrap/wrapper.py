@@ -8,6 +8,8 @@ within a tolerance; ``patchwrap.cache``) and converts inputs and outputs (numpy 
 from __future__ import annotations
 
 import inspect
+import os
+import sys
 import threading
 import warnings
 from collections.abc import Callable, Sequence
@@ -22,12 +24,35 @@ from .cache import ToleranceCache
 from .constraints import InputConstraints
 from .extract import extract_patch_batch
 from .geometry import Rotation
-from .layout import Method, PatchLayout, plan_layout
+from .layout import Method, PatchLayout, _plan_layout, input_scale
 from .merge import MergedDepth, Weight, merge_patches
 from .model_input import plan_model_input
-from .validation import check_image, check_intrinsics_batch, check_layout_options
+from .validation import check_image, check_intrinsics_batch, check_intrinsics_fit, check_layout_options, check_max_patch_pixels
 
-__all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model"]
+__all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model",
+           "DEFAULT_BATCH_PIXELS", "batch_patches"]
+
+#: ``batch_size="auto"``: patches per model call such that a call holds at most this many input pixels
+#: (at least one patch): 2 Mpx, e.g. 3 Metric3D inputs of 616x1064 or 4 NeWCRFs inputs of 352x1216.
+DEFAULT_BATCH_PIXELS = 2_000_000
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _warn(message: str, category: type[Warning]) -> None:
+    """warnings.warn pointing at the first caller outside patchwrap's core (the user's call)."""
+    frame, level = sys._getframe(0), 1
+    while frame is not None and os.path.dirname(os.path.abspath(frame.f_code.co_filename)) == _HERE:
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, category, stacklevel=level)
+
+
+def batch_patches(batch_size: Union[int, str], input_size: tuple[int, int]) -> int:
+    """Patches per model call: ``batch_size``, or for ``"auto"`` as many inputs of ``input_size`` as fit in
+    DEFAULT_BATCH_PIXELS (at least 1)."""
+    if batch_size == "auto":
+        return max(1, DEFAULT_BATCH_PIXELS // (input_size[0] * input_size[1]))
+    return int(batch_size)
 
 
 class WrapperSettings(BaseModel):
@@ -42,10 +67,23 @@ class WrapperSettings(BaseModel):
     rows: int = Field(1, ge=1)
     padding: float = Field(0.0, ge=0.0, lt=1.0)
     rotation: Rotation = "upright"
-    batch_size: int = Field(16, ge=1)
+    batch_size: Union[Literal["auto"], int] = "auto"
+    max_patch_pixels: Union[Literal["auto"], int, None] = "auto"
     weight: Union[Literal["gaussian", "uniform"], Callable] = "gaussian"
     dtype: Optional[Literal["float32", "float16", "bfloat16"]] = None
     invalid_depth: Literal["raise", "mask"] = "raise"
+
+    @field_validator("batch_size")
+    @classmethod
+    def _batch(cls, v):
+        if v != "auto" and (isinstance(v, bool) or v < 1):
+            raise ValueError(f"batch_size must be 'auto' or a positive integer, got {v!r}")
+        return v
+
+    @field_validator("max_patch_pixels")
+    @classmethod
+    def _max_pixels(cls, v):
+        return check_max_patch_pixels(v)
 
     @field_validator("patch_size")
     @classmethod
@@ -95,11 +133,7 @@ def _split_output(out: Any, b: int, size: tuple[int, int],
 
 
 def _input_scale(layout: PatchLayout, constraints: InputConstraints) -> float:
-    """Resize factor before the network: warp patches are rendered at the render focal already; the
-    whole image (``method="full"``) is resized so that its focal becomes the render focal."""
-    if layout.method == "full" and constraints.render_focal is not None:
-        return constraints.render_focal / float(layout.K[1, 1])
-    return 1.0
+    return input_scale(layout.method, layout.K, constraints)
 
 
 def predict_patches(
@@ -110,11 +144,14 @@ def predict_patches(
     constraints: InputConstraints,
     settings: WrapperSettings,
     device: torch.device,
+    on_masked: Optional[Callable[[int], None]] = None,
 ) -> list[MergedDepth]:
     """Run ``model`` on every patch of ``layouts`` (one per image of ``images`` (B, 3, H, W)) and merge.
 
-    Patches of all images go through the model in batches of ``settings.batch_size``; outputs are
-    checked, cropped/resized back to the patch (``plan_model_input``) and merged per image.
+    Patches of all images go through the model in batches of ``settings.batch_size`` (``"auto"``:
+    ``batch_patches``); outputs are checked, cropped/resized back to the patch (``plan_model_input``) and
+    merged per image. With ``invalid_depth="mask"``, ``on_masked(n)`` hears of each batch's masked pixels
+    (default: a warning per batch).
     """
     groups: dict[tuple[tuple[int, int], float], list[int]] = {}
     for b, lay in enumerate(layouts):
@@ -128,8 +165,9 @@ def predict_patches(
         tf = plan_model_input(size, constraints, scale)
         depth_out = torch.empty((len(patches), *size), dtype=torch.float32, device=device)
         conf_out: Optional[torch.Tensor] = None
-        for s in range(0, len(patches), settings.batch_size):
-            sl = slice(s, s + settings.batch_size)
+        step = batch_patches(settings.batch_size, tf.input_size)
+        for s in range(0, len(patches), step):
+            sl = slice(s, s + step)
             x = tf.images(patches[sl])
             K_in = tf.intrinsics(K_patch[sl])
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
@@ -141,9 +179,13 @@ def predict_patches(
                 n_bad = int(bad.sum())
                 if settings.invalid_depth == "raise":
                     raise ValueError(f"model returned non-finite or non-positive depth at {n_bad} patch pixels; "
-                                     "pass invalid_depth='mask' to drop such pixels with a warning")
-                warnings.warn(f"masking {n_bad} patch pixels where the model returned non-finite or non-positive depth",
-                              RuntimeWarning, stacklevel=3)
+                                     "from Python, build the PatchWrapper with invalid_depth='mask' to drop such "
+                                     "pixels with a warning")
+                if on_masked is not None:
+                    on_masked(n_bad)
+                else:
+                    _warn(f"masking {n_bad} patch pixels where the model returned non-finite or non-positive depth",
+                          RuntimeWarning)
             depth_out[sl] = torch.where(valid[sl] & ~bad, d, torch.zeros_like(d))
             if c is not None:
                 if conf_out is None:
@@ -167,6 +209,12 @@ class PatchWrapper:
     taking one argument gets images only. A model that is not an adapter (``patchwrap.DepthAdapter``)
     runs through the ``callable`` adapter with ``constraints``. ``method`` is ``"warp"`` (rotated patch cameras, the seed
     paper's method), ``"crop"`` or ``"full"`` (the whole image through the same path: the baseline).
+
+    ``batch_size``: patches per model call, or ``"auto"`` (the default): as many as keep a call under
+    ``DEFAULT_BATCH_PIXELS`` (2 Mpx) of network input. ``max_patch_pixels``: the planner's bound on the
+    pixels of a patch when ``patch_size`` is None (``plan_layout``): ``"auto"`` = the constraints'
+    ``pixel_budget``, else 0.5 Mpx with a warning when nothing else bounds the patch; None lifts it.
+    Each kind of warning (a crop's focal, the default pixel bound, masked depth) is given once per wrapper.
     """
 
     _CACHE_SIZE = 32
@@ -183,7 +231,8 @@ class PatchWrapper:
         rows: int = 1,
         padding: float = 0.0,
         rotation: Rotation = "upright",
-        batch_size: int = 16,
+        batch_size: Union[int, Literal["auto"]] = "auto",
+        max_patch_pixels: Union[int, Literal["auto"], None] = "auto",
         device: Union[str, torch.device, None] = None,
         weight: Weight = "gaussian",
         dtype: Union[str, torch.dtype, None] = None,
@@ -205,7 +254,8 @@ class PatchWrapper:
                                           rows=rows, padding=padding, rotation=rotation, constraints=self.constraints)
         self.settings = WrapperSettings(
             method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows, padding=padding,
-            rotation=rotation, batch_size=batch_size, weight=weight, dtype=dtype, invalid_depth=invalid_depth,
+            rotation=rotation, batch_size=batch_size, max_patch_pixels=max_patch_pixels, weight=weight, dtype=dtype,
+            invalid_depth=invalid_depth,
         )
         self.device = torch.device(device) if device is not None else model_device(model)
         self._call = as_patch_model(model)
@@ -213,6 +263,16 @@ class PatchWrapper:
         self._mode_lock = threading.Lock()
         self._active = 0
         self._restore_training = False
+        self._warned: set[str] = set()
+        #: Patch pixels masked so far (``invalid_depth="mask"``); only the first masking warns.
+        self.masked_pixels = 0
+
+    def _warn_once(self, key: str, message: str, category: type[Warning]) -> None:
+        with self._mode_lock:
+            if key in self._warned:
+                return
+            self._warned.add(key)
+        _warn(message, category)
 
     @property
     def constraints(self) -> InputConstraints:
@@ -255,21 +315,26 @@ class PatchWrapper:
     def _layout(self, image_size: tuple[int, int], K: Any, constraints: InputConstraints) -> PatchLayout:
         (K_np,) = check_intrinsics_batch(K, 1)
         size = (int(image_size[0]), int(image_size[1]))
+        check_intrinsics_fit(K_np, size, "K")
         s = self.settings
         planned = []
 
         def build() -> PatchLayout:
             planned.append(True)
-            return plan_layout(size, K_np, constraints=constraints, method=s.method, patch_size=s.patch_size,
-                               num_patches=s.num_patches, focal=s.focal, rows=s.rows, padding=s.padding,
-                               rotation=s.rotation)
+            return _plan_layout(size, K_np, constraints=constraints, method=s.method, patch_size=s.patch_size,
+                                num_patches=s.num_patches, focal=s.focal, rows=s.rows, padding=s.padding,
+                                rotation=s.rotation, max_patch_pixels=s.max_patch_pixels)
 
         layout = self._layouts.get((size, constraints), (K_np,), build)
+        if planned:
+            for note in layout.notes:
+                self._warn_once("pixel_bound", note + " (warned once per wrapper)", UserWarning)
         render = constraints.render_focal
         if planned and s.method == "crop" and render is not None and abs(layout.focal / render - 1) > 0.01:
-            warnings.warn(f"crop patches keep the image focal f={layout.focal:.1f}, but the model expects "
-                          f"render_focal={render:.1f}: its metric depth will be about {render / layout.focal:.2f} "
-                          "times off (use method='warp')", RuntimeWarning, stacklevel=3)
+            self._warn_once("crop_focal", f"crop patches keep the image focal f={layout.focal:.1f}, but the model "
+                            f"expects render_focal={render:.1f}: its metric depth will be about "
+                            f"{render / layout.focal:.2f} times off (use method='warp'; warned once per wrapper)",
+                            RuntimeWarning)
         return layout
 
     def predict(self, image: Any, K: Any) -> DepthPrediction:
@@ -284,13 +349,24 @@ class PatchWrapper:
         H_img, W_img = batch.shape[-2:]
         constraints = self.constraints
         layouts = [self._layout((H_img, W_img), k, constraints) for k in Ks]
+        masked = [0]
+
+        def on_masked(n: int) -> None:
+            masked[0] += n
+
         self._enter_eval()
         try:
             with torch.no_grad():
                 merged = predict_patches(self._call, batch, layouts, constraints=constraints,
-                                         settings=self.settings, device=self.device)
+                                         settings=self.settings, device=self.device, on_masked=on_masked)
         finally:
             self._leave_eval()
+        if masked[0]:
+            with self._mode_lock:
+                self.masked_pixels += masked[0]
+            self._warn_once("invalid_depth", f"masking {masked[0]} patch pixels where the model returned non-finite "
+                            "or non-positive depth (warned once per wrapper; the total so far is in "
+                            "PatchWrapper.masked_pixels)", RuntimeWarning)
         return self._package(merged, layouts, image, was_numpy, batched)
 
     __call__ = predict

@@ -220,10 +220,10 @@ def test_full_path_resizes_to_the_render_focal_and_pads_with_the_mean(family):
     model = make_model(family)
     adapter = ADAPTER_CLASSES[family](model)
     c = adapter.constraints
-    img = np.ascontiguousarray(kitti_rgb()[200:, 400:900])
+    img = np.ascontiguousarray(kitti_rgb()[150:, 400:900])  # principal point inside the part
     K = KITTI_K.copy()
     K[0, 2] -= 400
-    K[1, 2] -= 200
+    K[1, 2] -= 150
     pred = PatchWrapper(adapter, method="full").predict(img, K)
     (x,) = model.seen
     s = c.render_focal / KITTI_K[1, 1]
@@ -283,8 +283,6 @@ def test_kitti_default_layout_meets_constraints_and_covers_80_percent(family):
     layout = PatchWrapper(adapter).plan(KITTI_SIZE, KITTI_K)
     h, w = layout.patch_size
     identity = plan_model_input(layout.patch_size, c).is_identity
-    print(f"\n{family}: {layout.describe()}; stride {c.stride}, render focal {c.render_focal}, "
-          f"no resize: {identity}, coverage {100 * layout.coverage:.1f}%")
     assert layout.method == "warp"
     assert h % c.stride == 0 and w % c.stride == 0
     assert all(p.focal == c.render_focal for p in layout)
@@ -551,3 +549,13 @@ def test_checkpoint_mismatch_report(family, tmp_path):
     assert report.missing == [dec] and report.unexpected == ["head.extra.weight"]
     assert report.mismatched == [(enc, (3, 5), tuple(before[enc].shape))]
     assert report.loaded == len(before) - 2
+
+
+@pytest.mark.parametrize("family, budget", [("newcrfs", 352 * 1216), ("dpt", 352 * 1216),
+                                            ("depth_anything_v2", 518 * 1036)])
+def test_adapters_declare_their_training_pixel_count(family, budget):
+    adapter = ADAPTER_CLASSES[family](make_model(family))
+    assert adapter.constraints.pixel_budget == budget
+    big = np.array([[721.5377, 0.0, 1199.5], [0.0, 721.5377, 599.5], [0.0, 0.0, 1.0]])
+    h, w = PatchWrapper(adapter).plan((1200, 2400), big).patch_size
+    assert h * w <= budget

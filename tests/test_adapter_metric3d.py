@@ -167,8 +167,6 @@ def test_full_kitti_frame_equals_the_upstream_recipe():
     image = kitti_like_image()
     ref = official_recipe(model, image, K_KITTI)
     ours = full_prediction(model, image, K_KITTI)
-    diff = (ours - ref).abs() / ref
-    print(f"KITTI full vs upstream recipe: median rel. diff {float(diff.median()):.2e}, max {float(diff.max()):.2e}")
     torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-5)
 
 
@@ -249,7 +247,6 @@ def test_kitti_default_layout_fits_the_constraints(version):
     wrapper = PatchWrapper.from_adapter("metric3d", StandInMetric3D(version), version=version)
     layout = wrapper.plan(KITTI_SIZE, K_KITTI)
     h, w = layout.patch_size
-    print(f"metric3d {version} default layout: {layout.describe()}")
     assert h % stride == 0 and w % stride == 0
     assert wrapper.constraints.size_violations((h, w)) == []
     assert plan_model_input((h, w), wrapper.constraints).is_identity
@@ -339,3 +336,16 @@ def test_encoder_decoder_parameters_partition_the_model():
     ids_enc, ids_dec, ids_all = {id(p) for p in enc}, {id(p) for p in dec}, {id(p) for p in model.parameters()}
     assert enc and dec and not (ids_enc & ids_dec) and ids_enc | ids_dec == ids_all
     assert ids_enc == {id(p) for p in model.depth_model.encoder.parameters()}
+
+
+@pytest.mark.parametrize("version, budget", [("v2", 616 * 1064), ("v1", 544 * 1216)])
+def test_default_layout_stays_within_the_training_pixel_count(version, budget):
+    """On a DDAD frame (1936x1216, f about 2181) the default used to be 2 patches of about 1200x1800 (3x the
+    training pixels); the training size's pixel count now bounds each patch and f' is lowered to cover."""
+    adapter = Metric3DAdapter(StandInMetric3D(version), version=version)
+    assert adapter.constraints.pixel_budget == budget
+    K_ddad = np.array([[2181.0, 0.0, 967.5], [0.0, 2181.0, 607.5], [0.0, 0.0, 1.0]])
+    layout = PatchWrapper(adapter).plan((1216, 1936), K_ddad)
+    h, w = layout.patch_size
+    assert h * w <= budget and h * w >= 0.8 * budget
+    assert layout.focal < 2181.0 and layout.coverage > 0.95

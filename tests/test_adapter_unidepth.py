@@ -237,9 +237,6 @@ def test_kitti_default_layout_fits_without_resize(kitti_layouts, capsys):
         assert 200000 <= h * w <= 600000 and 0.5 <= w / h <= 2.5 and not c.size_violations((h, w))
         assert plan_model_input(lay.patch_size, c).is_identity
         assert not UniDepthAdapter(StandInUniDepth()).infer_alters(lay.patch_size)  # infer passes it through too
-        with capsys.disabled():
-            print(f"\nunidepth v2 KITTI {method}: {len(lay)} patches {h}x{w} at f'={lay.focal:.1f}, "
-                  f"coverage {lay.coverage:.1%}")
         assert lay.coverage >= 0.80
 
 
@@ -294,9 +291,6 @@ def test_v1_warp_runs_on_the_canvas(kitti_image, capsys):
     assert all(c[2] == (462, 616) for c in infer_calls(model))
     torch.testing.assert_close(torch.cat([c[1] for c in infer_calls(model)]),
                                tf.intrinsics(pred.layout.K_patches(dtype=torch.float32)))
-    with capsys.disabled():
-        print(f"\nunidepth v1 KITTI warp: {len(pred.layout)} patches {pred.layout.patch_size} -> 462x616, "
-              f"coverage {pred.layout.coverage:.1%}")
 
 
 # ------------------------------------------------------------------------------------------ training

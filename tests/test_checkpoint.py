@@ -104,3 +104,34 @@ def test_safetensors_of_a_model_with_a_shared_module_load_strictly(tmp_path):
     assert report.ok, str(report)
     for k, v in src.state_dict().items():
         torch.testing.assert_close(dst.state_dict()[k], v, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name, content", [("notes.pth", b"just some text\n"), ("empty.pth", b""),
+                                           ("notes.safetensors", b"hello\n"), ("empty.safetensors", b""),
+                                           ("tiny.pt", b"\n")])
+def test_a_file_that_is_no_checkpoint_is_named_as_such(tmp_path, name, content):
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=r"not a checkpoint \(\.pth/\.safetensors\) file: .*" + name):
+        read_state_dict(path)
+
+
+@pytest.mark.parametrize("suffix", [".pth", ".safetensors"])
+def test_a_truncated_checkpoint_says_so(tmp_path, suffix):
+    whole = tmp_path / f"whole{suffix}"
+    if suffix == ".safetensors":
+        save_file({k: v.contiguous() for k, v in net().state_dict().items()}, str(whole))
+    else:
+        torch.save(net().state_dict(), whole)
+    data = whole.read_bytes()
+    cut = tmp_path / f"cut{suffix}"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated") as info:
+        read_state_dict(cut)
+    assert "weights_only" not in str(info.value)  # a damaged file is no question of trust
+
+
+def test_trust_advice_names_what_python_callers_can_pass(tmp_path):
+    torch.save({"model": net().state_dict(), "args": argparse.Namespace(lr=1)}, tmp_path / "c.pth")
+    with pytest.raises(ValueError, match="from Python, pass weights_only=False"):
+        read_state_dict(tmp_path / "c.pth")

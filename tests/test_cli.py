@@ -404,7 +404,7 @@ def test_help_shows_every_default_and_no_markup(capsys):
     assert "``" not in top and "--version" in top
     assert main(["predict", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    for fragment in ("(default: warp)", "(default: 16)", "(default: 1)", "(default: 0.0)", "(default: outputs/predict)",
+    for fragment in ("(default: warp)", "(default: auto)", "(default: 1)", "(default: 0.0)", "(default: outputs/predict)",
                      "(default: 02)", "--manifest FILE", "--glob PATTERN", "current directory is on the import path"):
         assert fragment in text, fragment
     assert main(["eval", "--help"]) == 0

@@ -247,8 +247,6 @@ def test_splat_keeps_more_points_than_inverse_nearest(name, method):
             np.testing.assert_allclose(got, a.depth, rtol=1e-6, atol=0)
             assert int(dn.kept[i]) == a.filled
     st = _stats(name, method)
-    print(f"\n[{name} {method}] splat kept {100 * st['kept'] / st['in_patch']:.1f}%  "
-          f"inverse-nearest kept {100 * st['inv_kept'] / st['in_patch']:.1f}% of {st['in_patch']} points")
     assert st["kept"] > st["inv_kept"]
 
 
@@ -335,7 +333,6 @@ def test_print_sparse_statistics_table():
     lines = [head, "-" * len(head)]
     lines += [f"{a:<13}{b:<13}{c:<24}{n:>9d}{k:>8.2f}{col:>9.2f}{inv:>11.2f}{dup:>10.2f}"
               for a, b, c, n, k, col, inv, dup in rows]
-    print("\nsparse ground truth into patches (sums over frames and patches)\n" + "\n".join(lines))
     for name, method, _, n, kept, coll, inv, dup in rows:
         assert kept + coll == pytest.approx(100.0)
         if method == "crop":

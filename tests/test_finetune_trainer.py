@@ -130,9 +130,6 @@ def test_a_short_fine_tuning_lowers_the_loss_and_beats_the_median_depth_on_an_un
     assert [bool(r["val_abs_rel"]) for r in metrics] == [False, True] * 4
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 48 and summary["seconds_per_step"] > 0
-    with capsys.disabled():
-        print(f"\nfine-tuning, 48 steps: fixed-patch SILog {before:.3f} -> {after:.3f}; unseen frame AbsRel "
-              f"{model_abs_rel:.3f} vs constant {constant:.3f}; {summary['seconds_per_step']:.2f} s per step")
 
 
 def _csv(path: Path) -> list[dict]:
@@ -503,3 +500,109 @@ def test_a_run_resumed_from_a_mid_epoch_checkpoint_equals_the_uninterrupted_one(
         la, lb = _csv(tmp_path / "whole" / name), _csv(tmp_path / "resumed" / name)
         assert [{k: v for k, v in r.items() if k != "seconds"} for r in la] == \
                [{k: v for k, v in r.items() if k != "seconds"} for r in lb], name
+
+
+# ----------------------------------------------------------------------------------------- resuming with a changed config
+
+
+def _steady(cfg: dict) -> dict:
+    """No empty frames, so every step is taken (6 an epoch)."""
+    return dict(cfg, data=dict(cfg["data"], train=dict(cfg["data"]["train"], kwargs={"n": 4})))
+
+
+def _quiet_train(cfg, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return train(cfg, **kw)
+
+
+def test_resume_with_more_steps_goes_on_to_the_new_length_and_records_it(tmp_path, tiny_models, capsys):
+    # constant schedule: the grown run equals one started with the new length, bit for bit
+    short = _steady(tiny_config(tmp_path / "grown", tiny_models, steps=6, epochs=None, schedule={"name": "constant"},
+                                log_every=1))
+    longer = dict(short, steps=12)
+    whole = dict(longer, out_dir=str(tmp_path / "whole"))
+    _quiet_train(short)
+    assert json.loads((tmp_path / "grown" / "summary.json").read_text())["steps"] == 6
+    _quiet_train(longer, resume=True)
+    assert "step 6 of 12; steps: 6 -> 12: the run grows from 6 to 12 steps" in capsys.readouterr().out
+    _quiet_train(whole)
+    a, b = _weights(tmp_path / "whole" / "model.safetensors"), _weights(tmp_path / "grown" / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    summary = json.loads((tmp_path / "grown" / "summary.json").read_text())
+    assert summary["steps"] == 12 and summary["total_steps"] == 12
+    saved = json.loads((tmp_path / "grown" / "config.json").read_text())
+    assert saved["config"]["steps"] == 12 and saved["total_steps"] == 12
+    assert saved["length_history"] == [{"at_step": 6, "from_total_steps": 6, "to_total_steps": 12,
+                                        "steps": {"old": 6, "new": 12}}]
+
+
+def test_a_grown_run_takes_the_new_lengths_schedule_from_the_resumed_step(tmp_path, tiny_models):
+    cfg = _steady(tiny_config(tmp_path / "run", tiny_models, steps=6, epochs=None, log_every=1))  # poly
+    _quiet_train(cfg)
+    _quiet_train(dict(cfg, steps=12), resume=True)
+    rows = _csv(tmp_path / "run" / "train_log.csv")
+    old, new = (lr_factor(ScheduleConfig(name="poly"), n, 6) for n in (6, 12))
+    # a row's lr is the rate after its step: step s logs factor(s)
+    assert [float(r["lr_decoder"]) for r in rows] == pytest.approx(
+        [1e-2 * old(s) for s in range(1, 7)] + [1e-2 * new(s) for s in range(7, 13)])
+    assert float(rows[5]["lr_decoder"]) == 0.0 and float(rows[6]["lr_decoder"]) > 0.0
+
+
+def test_resume_refuses_a_changed_config_and_names_the_keys(tmp_path, tiny_models, capsys):
+    cfg = _steady(tiny_config(tmp_path / "run", tiny_models, steps=6, epochs=None))
+    _quiet_train(cfg)
+    changed = dict(cfg, steps=12, optimizer=dict(cfg["optimizer"], lr_decoder=2e-2),
+                   patches=dict(cfg["patches"], patches_per_image=4))
+    with pytest.raises(ConfigError) as err:
+        _quiet_train(changed, resume=True)
+    msg = str(err.value)
+    assert "2 key(s)" in msg and "optimizer.lr_decoder: 0.01 -> 0.02" in msg and "patches.patches_per_image: 3 -> 4" in msg
+    assert "steps" not in msg.split("key(s):")[1].split(".")[0]
+    with pytest.raises(ConfigError, match=r"shrink from 6 to 3 optimiser steps \(steps: 6 -> 3\)"):
+        _quiet_train(dict(cfg, steps=3), resume=True)
+    # where the run lives and how it reports may change; the run is finished, so nothing more happens
+    _quiet_train(dict(cfg, progress=True, log_every=3, keep_checkpoints=5), resume=True)
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["steps"] == 6
+    capsys.readouterr()
+
+
+# ----------------------------------------------------------------------------------------- paths in config files
+
+
+def test_relative_paths_in_a_config_file_resolve_against_its_folder(tmp_path, tiny_models, monkeypatch):
+    import yaml
+
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    cfg = tiny_config(Path("../runs/a"), tiny_models)
+    cfg["out_dir"] = "../runs/a"
+    cfg["model"]["checkpoint"] = "w/start.safetensors"
+    cfg["data"]["train"]["kwargs"]["cache_dir"] = "cache"
+    cfg["data"]["val"] = {"kind": "manifest", "path": "data/val"}
+    (folder / "c.yaml").write_text(yaml.safe_dump(cfg))
+    monkeypatch.chdir(tmp_path / "..")  # anywhere else
+    loaded = load_config(folder / "c.yaml")
+    assert loaded.out_dir == tmp_path / "runs" / "a"
+    assert loaded.model.checkpoint == folder / "w" / "start.safetensors"
+    assert loaded.data.train.kwargs == {"n": 4, "empty_every": 3, "cache_dir": str(folder / "cache")}
+    assert loaded.data.val.path == folder / "data" / "val"
+    in_python = load_config(cfg)  # a dict keeps its paths as given (relative to the working directory)
+    assert in_python.out_dir == Path("../runs/a") and in_python.data.val.path == Path("data/val")
+    with pytest.raises(ConfigError, match=f"model.checkpoint: no file {folder / 'w' / 'start.safetensors'}"):
+        _quiet_train(loaded)
+    del cfg["model"]["checkpoint"]
+    del cfg["data"]["train"]["kwargs"]["cache_dir"]  # the test frames take none
+    (folder / "c.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(ConfigError, match=f"data.val.path: no file {folder / 'data' / 'val' / 'manifest.json'}"):
+        _quiet_train(folder / "c.yaml")
+    with pytest.raises(ConfigError, match=f"tried {tmp_path / 'nothing.yaml'}"):
+        load_config(tmp_path / "nothing.yaml")
+
+
+def test_the_street_world_example_config_needs_nothing_outside_the_clone():
+    cfg = load_config(REPO / "finetune" / "configs" / "street_world_warp.yaml")
+    assert cfg.out_dir == REPO / "outputs" / "finetune" / "street_world_warp"
+    assert cfg.data.train.kind == "factory" and cfg.data.train.factory == "patchwrap.evals.reproduce:world_split"
+    assert cfg.data.train.kwargs["cache_dir"] == str(REPO / "outputs" / "world" / "cache")
+    assert cfg.data.val.kwargs["split"] == "val" and cfg.model.checkpoint is None

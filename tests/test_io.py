@@ -49,3 +49,25 @@ def test_colorize_depth_on_a_shared_scale():
     assert not np.array_equal(colorize_depth(near, valid)[5:], shared[5:])
     assert (colorize_depth(np.full_like(depth, 0.5), valid, inv_range=(1 / 50, 1.0)) == shared[0, 0]).all()  # clipped
     assert inverse_depth_range(depth, np.zeros_like(valid)) is None
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_atomic_files_get_the_mode_open_would_give(tmp_path, umask):
+    import os
+    import stat
+
+    from patchwrap.io import write_depth_png
+
+    old = os.umask(umask)
+    try:
+        paths = [write_json(tmp_path / "a.json", {"x": 1}), write_npy(tmp_path / "a.npy", np.zeros(3)),
+                 tmp_path / "d.png"]
+        write_depth_png(paths[2], np.ones((4, 5), np.float32))
+        with open(tmp_path / "plain.txt", "w"):
+            pass
+    finally:
+        os.umask(old)
+    expected = stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode)
+    assert expected == 0o666 & ~umask
+    for p in paths:
+        assert stat.S_IMODE(p.stat().st_mode) == expected, p

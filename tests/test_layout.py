@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -258,3 +259,47 @@ def test_roll_turns_the_patch_about_its_optical_axis():
         assert np.allclose(r[:2] / r[2], 0, atol=1e-12) and np.isclose(np.linalg.det(p.R), 1)
     rel = b.R @ a.R.T
     assert np.isclose(math.atan2(rel[1, 0], rel[0, 0]), 0.3) and np.allclose(rel[2], [0, 0, 1])
+
+
+def test_full_layout_says_what_the_model_saw():
+    c = InputConstraints(stride=32, render_focal=370.0)
+    text = plan_layout(KITTI_SIZE, KITTI_K, method="full", constraints=c).describe()
+    assert text.startswith("full layout: 1 patch: the whole 375x1242 image, resized to 192x637 at f'=370.")
+    assert "padded to 192x640 for the model" in text and "patches" not in text
+    assert plan_layout(KITTI_SIZE, KITTI_K, method="full").describe() == (
+        "full layout: 1 patch: the whole 375x1242 image at f'=721.5")
+
+
+def test_describe_counts_patches_in_words():
+    one = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(288, 352), num_patches=1).describe()
+    three = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(288, 352), num_patches=3).describe()
+    assert "1 patch of 288x352" in one and "3 patches of 288x352" in three
+
+
+@pytest.mark.parametrize("method", ["warp", "crop", "full"])
+def test_K_of_another_image_size_is_refused(method):
+    with pytest.raises(ValueError, match=r"K does not match an image of 10 x 10 .*cx = 609\.6 lies outside \[-0\.5, "):
+        plan_layout((10, 10), KITTI_K, method=method)
+
+
+def test_unbounded_patches_get_the_default_pixel_bound_with_a_warning():
+    size, K = (3000, 3000), np.array([[1500.0, 0, 1499.5], [0, 1500.0, 1499.5], [0, 0, 1]])
+    with pytest.warns(UserWarning, match=r"at most 500,000 pixels .*max_patch_pixels=None") as record:
+        layout = plan_layout(size, K)
+    assert record[0].filename == __file__
+    h, w = layout.patch_size
+    assert h * w <= 500_000 and layout.coverage > 0.9
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        big = plan_layout(size, K, max_patch_pixels=None)
+        assert math.prod(big.patch_size) > 2_000_000
+        small = plan_layout(size, K, max_patch_pixels=100_000)
+        assert math.prod(small.patch_size) <= 100_000
+        budget = plan_layout(size, K, constraints=InputConstraints(stride=32, pixel_budget=300_000))
+        assert math.prod(budget.patch_size) <= 300_000 and budget.coverage > 0.9
+        plan_layout(KITTI_SIZE, KITTI_K)  # the default bound does not bind on KITTI: no warning
+
+
+def test_max_patch_pixels_is_checked():
+    with pytest.raises(ValueError, match="max_patch_pixels must be"):
+        plan_layout(KITTI_SIZE, KITTI_K, max_patch_pixels=0)

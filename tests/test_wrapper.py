@@ -273,3 +273,70 @@ def test_bad_model_output(out, match):
 
     with pytest.raises((ValueError, TypeError), match=match):
         PatchWrapper(model, patch_size=(96, 144)).predict(torch.rand(3, *SIZE), K)
+
+
+def test_K_of_another_image_size_is_refused_for_every_method():
+    img = np.zeros((10, 10, 3), np.uint8)
+    for method in ("warp", "crop", "full"):
+        with pytest.raises(ValueError, match=r"K does not match an image of 10 x 10 .*cx = 179\.5 lies outside"):
+            PatchWrapper(constant_model, method=method).predict(img, K)
+
+
+def test_batch_size_auto_keeps_calls_under_the_pixel_budget():
+    from patchwrap.wrapper import DEFAULT_BATCH_PIXELS, batch_patches
+
+    assert PatchWrapper(constant_model).settings.batch_size == "auto"
+    assert batch_patches("auto", (616, 1064)) == DEFAULT_BATCH_PIXELS // (616 * 1064) == 3
+    assert batch_patches("auto", (4000, 4000)) == 1 and batch_patches(5, (4000, 4000)) == 5
+    sizes = []
+
+    def model(images, K_patch):
+        sizes.append(images.shape[0])
+        return constant_model(images, K_patch)
+
+    img = np.zeros((*SIZE, 3), np.uint8)
+    PatchWrapper(model, patch_size=(96, 144), num_patches=4).predict(img, K)
+    assert sizes == [4]  # 4 x 96x144 is far under 2 Mpx: one call
+    with pytest.raises(ValueError, match="batch_size"):
+        PatchWrapper(constant_model, batch_size=0)
+
+
+def test_warnings_come_once_and_point_at_the_callers_line():
+    def holes(images, K_patch):
+        d = constant_model(images, K_patch)
+        d[:, 0, 0] = float("nan")
+        return d
+
+    img = np.zeros((*SIZE, 3), np.uint8)
+    small = np.zeros((100, 300, 3), np.uint8)
+    K_small = Intrinsics.from_matrix(K).scaled(300 / 360).numpy()
+    c = InputConstraints(render_focal=400.0)
+    wrapper = PatchWrapper(holes, constraints=c, method="crop", patch_size=(96, 144), invalid_depth="mask")
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        for image, cam in ((img, K), (small, K_small), (img, K)):
+            wrapper.predict(image, cam)
+    messages = [str(w.message) for w in record]
+    assert sum("crop patches keep the image focal" in m for m in messages) == 1, messages
+    assert sum(m.startswith("masking") for m in messages) == 1, messages
+    assert len(record) == 2 and all(w.filename == __file__ for w in record)
+    assert wrapper.masked_pixels >= 3
+
+
+def test_default_pixel_bound_warns_once_at_the_caller():
+    K_big = np.array([[1500.0, 0, 1499.5], [0, 1500.0, 1499.5], [0, 0, 1]])
+    wrapper = PatchWrapper(constant_model)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        wrapper.plan((3000, 3000), K_big)
+        wrapper.plan((3000, 2990), K_big)
+    assert len(record) == 1 and "at most 500,000 pixels" in str(record[0].message)
+    assert record[0].filename == __file__
+
+
+def test_invalid_depth_advice_names_a_reachable_option():
+    def nan_model(images, K_patch):
+        return torch.full((images.shape[0], images.shape[2], images.shape[3]), float("nan"))
+
+    with pytest.raises(ValueError, match="from Python, build the PatchWrapper with invalid_depth='mask'"):
+        PatchWrapper(nan_model, patch_size=(96, 144)).predict(np.zeros((*SIZE, 3), np.uint8), K)

@@ -1,5 +1,5 @@
 # The seed paper's baseline network (a timm ResNet-18 encoder-decoder, random init) fine-tuned on warp patches
-# of two of the KITTI frames in ../shared/data, validated on the third. A small CPU run: a few minutes.
+# of two of the KITTI frames in ../shared/data (beside the clone; paths here are relative to this file), validated on the third. A small CPU run: a few minutes.
 #   .venv/bin/patchwrap finetune finetune/configs/baseline_kitti_warp.yaml
 model:
   factory: patchwrap.adapters.baseline:BaselineDepthNet   # module:callable that builds the family's model
@@ -7,8 +7,8 @@ model:
   adapter: baseline                             # a registered adapter (patchwrap adapters)
   # checkpoint: weights/start.safetensors       # a local file, loaded through the adapter
 data:
-  train: {kind: manifest, path: ../shared/data/kitti_raw, indices: [0, 1]}
-  val: {kind: manifest, path: ../shared/data/kitti_raw, indices: [2]}
+  train: {kind: manifest, path: ../../../shared/data/kitti_raw, indices: [0, 1]}
+  val: {kind: manifest, path: ../../../shared/data/kitti_raw, indices: [2]}
 patches:
   method: warp            # warp | crop | full
   size: [128, 192]        # h, w as the network sees them (no resize follows)
@@ -22,4 +22,4 @@ epochs: 8
 batch_size: 4
 precision: fp32           # bf16 on CPU or GPU, fp16 (loss scaling) on GPU
 validation: {metric: abs_rel}
-out_dir: outputs/finetune/baseline_kitti_warp
+out_dir: ../../outputs/finetune/baseline_kitti_warp
