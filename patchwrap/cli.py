@@ -367,6 +367,22 @@ MODEL_HELP = ("model factory as module:factory, called with no arguments (the cu
               "path, as with python -m, so ./mymod.py is found as mymod)")
 
 
+def _add_run_options(parser: argparse.ArgumentParser) -> None:
+    """How the model runs: options shared by ``predict`` and ``eval``."""
+    parser.add_argument("--batch-size", type=_batch_size, default="auto",
+                        help="patches per model call, or auto: as many as keep a call under 2 Mpx of network input")
+    parser.add_argument("--max-patch-pixels", type=_max_pixels, default="auto",
+                        help="largest patch the planner may choose: auto (the adapter's training pixel count, else "
+                             "0.5 Mpx), a pixel count, or none (no bound)")
+    parser.add_argument("--invalid-depth", choices=["raise", "mask"], default="raise",
+                        help="non-finite or non-positive model depth: raise an error, or mask those pixels with a warning")
+    parser.add_argument("--trust-pickle", action="store_true",
+                        help="read a .pth/.ckpt checkpoint that holds pickled objects besides tensors (only for a file "
+                             "you trust: unpickling runs code)")
+    parser.add_argument("--device", type=_parse_device, default=None,
+                        help="torch device (cpu, cuda, cuda:1, ...); default: where the model is")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="patchwrap", description=DESCRIPTION, formatter_class=_Formatter)
     parser.add_argument("--version", action="version", version=f"patchwrap {_version()}")
@@ -419,18 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--padding", type=float, default=0.0, help="extra overlap between patches, as a fraction")
     p.add_argument("--rotation", choices=["upright", "paper"], default="upright",
                    help="patch camera rotation: upright (no roll) or the paper's")
-    p.add_argument("--batch-size", type=_batch_size, default="auto",
-                   help="patches per model call, or auto: as many as keep a call under 2 Mpx of network input")
-    p.add_argument("--max-patch-pixels", type=_max_pixels, default="auto",
-                   help="largest patch the planner may choose: auto (the adapter's training pixel count, else "
-                        "0.5 Mpx), a pixel count, or none (no bound)")
-    p.add_argument("--invalid-depth", choices=["raise", "mask"], default="raise",
-                   help="non-finite or non-positive model depth: raise an error, or mask those pixels with a warning")
-    p.add_argument("--trust-pickle", action="store_true",
-                   help="read a .pth/.ckpt checkpoint that holds pickled objects besides tensors (only for a file "
-                        "you trust: unpickling runs code)")
-    p.add_argument("--device", type=_parse_device, default=None,
-                   help="torch device (cpu, cuda, cuda:1, ...); default: where the model is")
+    _add_run_options(p)
     p.add_argument("--out", type=Path, default=Path("outputs/predict"), help="output folder")
     sub.add_parser("adapters", help="list the registered adapters and their default constraints",
                    formatter_class=_Formatter)
@@ -461,18 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--min-depth", type=float, default=1e-3, help="smallest ground-truth depth scored, metres")
     e.add_argument("--max-depth", type=float, default=80.0, help="largest ground-truth depth scored, metres")
     e.add_argument("--figures", type=int, default=2, help="images that get a qualitative figure")
-    e.add_argument("--batch-size", type=_batch_size, default="auto",
-                   help="patches per model call, or auto: as many as keep a call under 2 Mpx of network input")
-    e.add_argument("--max-patch-pixels", type=_max_pixels, default="auto",
-                   help="largest patch the planner may choose: auto (the adapter's training pixel count, else "
-                        "0.5 Mpx), a pixel count, or none (no bound)")
-    e.add_argument("--invalid-depth", choices=["raise", "mask"], default="raise",
-                   help="non-finite or non-positive model depth: raise an error, or mask those pixels with a warning")
-    e.add_argument("--trust-pickle", action="store_true",
-                   help="read a .pth/.ckpt checkpoint that holds pickled objects besides tensors (only for a file "
-                        "you trust: unpickling runs code)")
-    e.add_argument("--device", type=_parse_device, default=None,
-                   help="torch device (cpu, cuda, cuda:1, ...); default: where the model is")
+    _add_run_options(e)
     e.add_argument("--out", type=Path, default=Path("outputs/eval"), help="output folder")
     e.add_argument("--force", action="store_true",
                    help="discard the results already in --out (of another model, checkpoint, method set, data or "
@@ -645,18 +639,23 @@ def _predict_inputs(args: argparse.Namespace) -> list[tuple[str, Path, np.ndarra
         raise UsageError("give the camera: --K fx,fy,cx,cy, --calib FILE or --manifest FILE (or a folder holding a "
                          "manifest.json)")
 
+    def given_K(path: Path) -> Optional[np.ndarray]:
+        """The K the command line gives an image: --K, one --calib K, or its --calib manifest entry's."""
+        if args.K is not None:
+            return args.K
+        if calib_K is not None:
+            return calib_K
+        if path.resolve() in calib_entries:
+            return _entry_K(calib_entries[path.resolve()], f"--calib {args.calib}")
+        return None
+
     jobs: list[tuple[Path, np.ndarray]] = []
     for entries, root, where in manifests:
         chosen = [e for e in entries if pattern is None or fnmatch.fnmatch(e.image, pattern)]
         for e in chosen:
             path = root / e.image
-            if args.K is not None:
-                K = args.K
-            elif calib_K is not None:
-                K = calib_K
-            elif path.resolve() in calib_entries:
-                K = _entry_K(calib_entries[path.resolve()], f"--calib {args.calib}")
-            else:
+            K = given_K(path)
+            if K is None:
                 K = _entry_K(e, where)
             if args.K is not None or calib_K is not None:
                 _entry_K(e, where)  # a non-pinhole image is refused whatever K is given
@@ -667,13 +666,8 @@ def _predict_inputs(args: argparse.Namespace) -> list[tuple[str, Path, np.ndarra
         files = _image_files(plain, pattern)
         fallback: Optional[np.ndarray] = None
         for f in files:
-            if args.K is not None:
-                K = args.K
-            elif calib_K is not None:
-                K = calib_K
-            elif f.resolve() in calib_entries:
-                K = _entry_K(calib_entries[f.resolve()], f"--calib {args.calib}")
-            else:
+            K = given_K(f)
+            if K is None:
                 assert calib_manifest is not None
                 if fallback is None:
                     fallback = _single_K(calib_manifest[0], Path(args.calib), f"to {f}, which it does not list")

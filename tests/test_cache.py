@@ -59,10 +59,28 @@ def test_least_recently_used_leaves_first():
         ToleranceCache(maxsize=0)
 
 
+def run_threads(worker, n: int) -> list[Exception]:
+    """Run ``worker(i)`` for i < n in n threads; the exceptions they raised (a thread's would not fail a test)."""
+    errors: list[Exception] = []
+
+    def guarded(i: int) -> None:
+        try:
+            worker(i)
+        except Exception as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=guarded, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return errors
+
+
 def test_threads_building_one_key_get_one_object():
     cache: ToleranceCache[object] = ToleranceCache(maxsize=3)
     start = threading.Barrier(8)
-    got, errors = [], []
+    got = []
 
     def slow_build() -> object:
         time.sleep(0.02)
@@ -70,21 +88,13 @@ def test_threads_building_one_key_get_one_object():
 
     def worker(seed: int) -> None:
         rng = np.random.default_rng(seed)
-        try:
-            start.wait()
-            got.append(cache.get("same", [K], slow_build))
-            start.wait()
-            for _ in range(300):  # many keys on a small cache: evictions while others read
-                cache.get(int(rng.integers(6)), [K * (1 + 0.01 * int(rng.integers(3)))], object)
-        except Exception as exc:  # collected: an exception in a thread would not fail the test
-            errors.append(exc)
+        start.wait()
+        got.append(cache.get("same", [K], slow_build))
+        start.wait()
+        for _ in range(300):  # many keys on a small cache: evictions while others read
+            cache.get(int(rng.integers(6)), [K * (1 + 0.01 * int(rng.integers(3)))], object)
 
-    threads = [threading.Thread(target=worker, args=(i,)) for i in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors
+    assert not run_threads(worker, 8)
     assert len(got) == 8 and all(g is got[0] for g in got)
 
 
@@ -122,41 +132,24 @@ def test_concurrent_predictions_equal_sequential_ones():
     expected = [wrapper.predict(im, k).depth for im, k in zip(images, Ks)]
     fresh = _baseline_wrapper(200.0, patch_size=(64, 96), batch_size=2)
     results: dict[int, np.ndarray] = {}
-    errors = []
     start = threading.Barrier(4)
 
     def worker(i: int) -> None:
-        try:
-            start.wait()
-            for _ in range(2):
-                results[i] = fresh.predict(images[i], Ks[i]).depth
-        except Exception as exc:
-            errors.append(exc)
+        start.wait()
+        for _ in range(2):
+            results[i] = fresh.predict(images[i], Ks[i]).depth
 
-    threads = [threading.Thread(target=worker, args=(i,)) for i in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors
+    assert not run_threads(worker, 4)
     for i in range(4):
         np.testing.assert_allclose(results[i], expected[i], rtol=1e-5)
 
 
 def test_the_registry_resolves_builtins_from_many_threads():
     start = threading.Barrier(6)
-    found, errors = [], []
+    found = []
 
-    def worker() -> None:
-        try:
-            start.wait()
-            found.append(tuple(get_adapter(n) for n in sorted(BUILTIN_ADAPTERS)))
-        except Exception as exc:
-            errors.append(exc)
+    def worker(i: int) -> None:
+        start.wait()
+        found.append(tuple(get_adapter(n) for n in sorted(BUILTIN_ADAPTERS)))
 
-    threads = [threading.Thread(target=worker) for _ in range(6)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors and len(set(found)) == 1
+    assert not run_threads(worker, 6) and len(set(found)) == 1
