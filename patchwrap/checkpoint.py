@@ -99,7 +99,8 @@ def read_state_dict(path: Any, *, wrappers: Sequence[str] = ("model_state_dict",
         except Exception as exc:
             refused = weights_only and isinstance(exc, pickle.UnpicklingError) and "weights_only" in str(exc)
             hint = (" (it holds pickled objects other than tensors: from Python, pass weights_only=False to "
-                    "read_state_dict or load_checkpoint if you trust the file)") if refused else ""
+                    "read_state_dict or load_checkpoint (patchwrap predict / eval: --trust-pickle) "
+                    "if you trust the file)") if refused else ""
             if not refused:
                 first = str(exc).split(". ")[0].strip() or type(exc).__name__
                 raise ValueError(f"cannot read checkpoint {p}: a damaged or truncated torch file ({first})") from None

@@ -179,8 +179,8 @@ def predict_patches(
                 n_bad = int(bad.sum())
                 if settings.invalid_depth == "raise":
                     raise ValueError(f"model returned non-finite or non-positive depth at {n_bad} patch pixels; "
-                                     "from Python, build the PatchWrapper with invalid_depth='mask' to drop such "
-                                     "pixels with a warning")
+                                     "from Python, build the PatchWrapper with invalid_depth='mask' (patchwrap "
+                                     "predict / eval: --invalid-depth mask) to drop such pixels with a warning")
                 if on_masked is not None:
                     on_masked(n_bad)
                 else:
