@@ -43,7 +43,7 @@ if TYPE_CHECKING:  # bound at run time by _load_heavy
     from .constraints import InputConstraints
     from .io import write_depth_png, write_image, write_json, write_npy
     from .manifest import ManifestEntry
-    from .validation import check_layout_options
+    from .validation import check_intrinsics_fit, check_layout_options
     from .wrapper import PatchWrapper
 
 __all__ = ["main", "load_factory", "read_calibration", "UsageError", "MissingInputError"]
@@ -70,13 +70,15 @@ def _load_heavy() -> None:
     from .io import write_image as _write_image
     from .io import write_json as _write_json
     from .io import write_npy as _write_npy
+    from .validation import check_intrinsics_fit as _check_intrinsics_fit
     from .validation import check_layout_options as _check_layout_options
     from .wrapper import PatchWrapper as _PatchWrapper
 
     globals().update(np=numpy, torch=_torch, Intrinsics=_Intrinsics, read_kitti_calibration=_read_kitti_calibration,
                      InputConstraints=_InputConstraints,
                      write_depth_png=_write_depth_png, write_image=_write_image, write_json=_write_json,
-                     write_npy=_write_npy, check_layout_options=_check_layout_options, PatchWrapper=_PatchWrapper)
+                     write_npy=_write_npy, check_layout_options=_check_layout_options,
+                     check_intrinsics_fit=_check_intrinsics_fit, PatchWrapper=_PatchWrapper)
 
 
 if "torch" in sys.modules:  # the package's __init__ has already paid for torch: nothing to save by waiting
@@ -566,7 +568,11 @@ def _wrapper(args: argparse.Namespace) -> PatchWrapper:
     wrapper = PatchWrapper.from_adapter(args.adapter, model, **options)
     if args.checkpoint is not None:
         # the wrapper plans from the adapter's current constraints: a checkpoint may carry its training focal
-        print(wrapper.model.load_checkpoint(args.checkpoint, weights_only=not args.trust_pickle))
+        try:
+            report = wrapper.model.load_checkpoint(args.checkpoint, weights_only=not args.trust_pickle)
+        except ValueError as exc:  # not a checkpoint, a damaged one, or one of another model
+            raise UsageError(f"--checkpoint: {exc}") from None
+        print(report)
     return wrapper
 
 
@@ -701,6 +707,10 @@ def run_predict(args: argparse.Namespace) -> dict:
 
     results = []
     for stem, image, rgb, truth, K in tqdm(jobs, total=total, desc="predict", unit="image", disable=total < 2):
+        try:  # a K given on the command line (or in a manifest) for an image of another size
+            check_intrinsics_fit(np.asarray(K, dtype=np.float64), tuple(rgb.shape[:2]))
+        except ValueError as exc:
+            raise UsageError(f"{stem}: {exc}") from None
         t0 = time.perf_counter()
         pred = wrapper.predict(image, K)
         seconds = time.perf_counter() - t0

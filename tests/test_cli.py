@@ -436,3 +436,17 @@ def test_model_from_the_current_directory(tmp_path, monkeypatch, capsys):
                  "--out", "o"]) == 0
     out = capsys.readouterr().out
     assert "1 patches" not in out and "1 image;" in out
+
+
+def test_a_K_of_another_image_and_a_file_that_is_no_checkpoint_are_usage_errors(tmp_path, capsys):
+    image = tmp_path / "tiny.png"
+    cv2.imwrite(str(image), np.zeros((10, 10, 3), np.uint8))
+    common = [str(image), "--model", "patchwrap.evals.reproduce:small_net", "--out", str(tmp_path / "out")]
+    assert main(["predict", *common, "--K", "721.5,721.5,609.6,172.9"]) == 2
+    err = capsys.readouterr().err
+    assert "K does not match an image of 10 x 10" in err and "cx = 609.6" in err and "Traceback" not in err
+    text = tmp_path / "weights.pth"
+    text.write_text("not weights\n")
+    assert main(["predict", *common, "--K", "721.5,721.5,4.5,4.5", "--adapter", "baseline",
+                 "--checkpoint", str(text)]) == 2
+    assert "--checkpoint: not a checkpoint (.pth/.safetensors) file" in capsys.readouterr().err
