@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 __all__ = ["atomic_write", "write_depth_png", "write_json", "write_npy", "colorize_depth", "inverse_depth_range",
-           "write_image", "draw_layout"]
+           "write_image"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
@@ -69,16 +69,6 @@ def write_depth_png(path, depth: np.ndarray, scale: float = 256.0) -> int:
     clipped = int((value > 65535).sum())
     atomic_write(path, _imwrite(np.clip(value, 0, 65535).astype(np.uint16)))
     return clipped
-
-
-def draw_layout(rgb: np.ndarray, footprints: list[np.ndarray], color=(255, 255, 255)) -> np.ndarray:
-    """The image with each patch footprint (4, 2) drawn as a closed polygon (pixel-centre coordinates)."""
-    out = np.ascontiguousarray(rgb.copy())
-    shift = 4  # sub-pixel precision for cv2
-    for corners in footprints:
-        pts = np.round(np.asarray(corners) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(out, [pts], isClosed=True, color=color, thickness=2, lineType=cv2.LINE_AA, shift=shift)
-    return out
 
 
 def write_image(path, rgb: np.ndarray) -> Path:
