@@ -1,9 +1,10 @@
 """patchwrap: camera-consistent patch-based inference for monocular metric depth models.
 
-``PatchWrapper(model).predict(image, K)`` plans patch cameras rotated toward each patch centre
-(fixed intrinsics), runs the model on each warped patch, re-projects the patch z-depths into the
-image camera and merges them with Gaussian weights (Coscia et al., seed paper; conventions in
-the README and docs/).
+``PatchWrapper(model).predict(image, camera)`` plans patch cameras rotated toward each patch centre
+(fixed intrinsics), runs the model on each warped patch, re-projects the patch depths into the
+source camera and merges them with Gaussian weights (Coscia et al., seed paper; conventions in
+the README and docs/). The camera is a pinhole K or any model of ``patchwrap.cameras`` (OpenCV,
+Kannala-Brandt fisheye, MEI, equirectangular panorama).
 
 One import name: the family adapters, the evaluation harness and the trainer install as
 ``patchwrap.adapters``, ``patchwrap.evals`` and ``patchwrap.finetune``. The core (this package's own
@@ -24,6 +25,14 @@ __version__ = "0.1.0"
 #: patchwrap`` and ``patchwrap --help`` do not pay for torch.
 _EXPORTS = {
     "Intrinsics": "camera",
+    "Camera": "cameras",
+    "Pinhole": "cameras",
+    "OpenCV": "cameras",
+    "Fisheye": "cameras",
+    "Mei": "cameras",
+    "Equirectangular": "cameras",
+    "camera_from_dict": "cameras",
+    "read_camera_file": "camera_files",
     "InputConstraints": "constraints",
     "PatchCamera": "layout",
     "PatchLayout": "layout",
@@ -46,6 +55,14 @@ _EXPORTS = {
 
 __all__ = [
     "Intrinsics",
+    "Camera",
+    "Pinhole",
+    "OpenCV",
+    "Fisheye",
+    "Mei",
+    "Equirectangular",
+    "camera_from_dict",
+    "read_camera_file",
     "InputConstraints",
     "PatchCamera",
     "PatchLayout",
@@ -88,6 +105,8 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:
     from .adapter import CallableAdapter, DepthAdapter, TrainOutput
     from .camera import Intrinsics
+    from .camera_files import read_camera_file
+    from .cameras import Camera, Equirectangular, Fisheye, Mei, OpenCV, Pinhole, camera_from_dict
     from .constraints import InputConstraints
     from .extract import DepthPatches, extract_depth, extract_patches, patch_valid_mask
     from .layout import PatchCamera, PatchLayout, coverage_mask, make_patch, plan_layout

@@ -8,14 +8,15 @@ lies inside [-0.5, W - 0.5] x [-0.5, H - 0.5] and in front of the image camera.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple, Union
+from typing import NamedTuple, Optional, Union
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .geometry import pixel_grid
+from .geometry import pixel_grid, pixel_rays
 from .layout import PatchCamera, PatchLayout
+from .ray_maps import patch_source_points, source_rays
 
 __all__ = [
     "extract_patches",
@@ -41,6 +42,18 @@ def _source_points(layout: PatchLayout, device, dtype=torch.float32) -> tuple[to
     return (q[..., :2] / s.unsqueeze(-1)).to(dtype), s.to(dtype)
 
 
+def _sample_points(layout: PatchLayout, device, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    """Source pixels read by every patch pixel (N, h, w, 2) and whether each sees the source (N, h, w): through
+    H^-1 for homography layouts (inside the image, in front), through rays for ray layouts (``ray_maps``)."""
+    if layout.is_ray:
+        xy, ok = patch_source_points(layout, device)
+        return xy.to(dtype), ok
+    H_img, W_img = layout.image_size
+    xy, s = _source_points(layout, device, dtype)
+    x, y = xy[..., 0], xy[..., 1]
+    return xy, (s > 0) & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
+
+
 def patch_valid_mask(layout: PatchLayout, device=None) -> torch.Tensor:
     """Which patch pixels see the image, (N, h, w) bool (False where the patch leaves the image)."""
     H_img, W_img = layout.image_size
@@ -51,9 +64,7 @@ def patch_valid_mask(layout: PatchLayout, device=None) -> torch.Tensor:
             (ys, xs), (pys, pxs) = _crop_overlap(p, layout.image_size)
             out[i, pys, pxs] = True
         return out
-    xy, s = _source_points(layout, device)
-    x, y = xy[..., 0], xy[..., 1]
-    return (s > 0) & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
+    return _sample_points(layout, device)[1]
 
 
 def _crop_overlap(p: PatchCamera, image_size: tuple[int, int]) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
@@ -80,6 +91,13 @@ def _check_layouts(images: torch.Tensor, layouts: Sequence[PatchLayout]) -> None
             raise TypeError(f"layout[{i}] must be a PatchLayout, got {type(lay).__name__}")
         if tuple(images.shape[-2:]) != tuple(lay.image_size):
             raise ValueError(f"image {i} is {tuple(images.shape[-2:])} but its layout was planned for {lay.image_size}")
+
+
+def _wraps(layouts: Sequence[PatchLayout]) -> bool:
+    wraps = {lay.is_ray and lay.source_camera.wraps for lay in layouts}
+    if len(wraps) > 1:
+        raise ValueError("one call cannot mix full panoramas with other cameras: extract them in separate calls")
+    return wraps.pop()
 
 
 class PatchBatch(NamedTuple):
@@ -146,14 +164,19 @@ def extract_patch_batch(
     n_max = max(counts)
     grids = torch.full((B, n_max, h, w, 2), -4.0, dtype=work, device=device)
     valid = torch.zeros((B, n_max, h, w), dtype=torch.bool, device=device)
+    wrap = _wraps(layouts)
+    source = images.to(work)
+    if wrap:
+        # a full panorama continues across its longitude seam: one wrapped column on each side
+        source = torch.cat([source[..., -1:], source, source[..., :1]], dim=-1)
+    W_src = source.shape[-1]
     for b, lay in enumerate(layouts):
-        xy, s = _source_points(lay, device, work)
-        x, y = xy[..., 0], xy[..., 1]
-        ok = (s > 0) & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
-        grids[b, : len(lay), ..., 0] = torch.where(ok, (2 * x + 1) / W_img - 1, -4.0)
+        xy, ok = _sample_points(lay, device, work)
+        x, y = xy[..., 0] + (1 if wrap else 0), xy[..., 1]
+        grids[b, : len(lay), ..., 0] = torch.where(ok, (2 * x + 1) / W_src - 1, -4.0)
         grids[b, : len(lay), ..., 1] = torch.where(ok, (2 * y + 1) / H_img - 1, -4.0)
         valid[b, : len(lay)] = ok
-    sampled = F.grid_sample(images.to(work), grids.reshape(B, n_max * h, w, 2), mode="bilinear",
+    sampled = F.grid_sample(source, grids.reshape(B, n_max * h, w, 2), mode="bilinear",
                             padding_mode="border", align_corners=False)
     sampled = sampled.reshape(B, C, n_max, h, w).permute(0, 2, 1, 3, 4)
     keep = torch.cat([torch.arange(n, device=device) + b * n_max for b, n in enumerate(counts)])
@@ -193,20 +216,96 @@ def _as_depth_tensor(depth, layout: PatchLayout) -> torch.Tensor:
     return torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth))
 
 
-def extract_depth(depth, layout: PatchLayout, *, sparse: Union[bool, str] = "auto") -> DepthPatches:
-    """Ground-truth z-depth into each patch camera: z' = z r_z (DESIGN.md), 0 = invalid.
+def extract_depth(depth, layout: PatchLayout, *, sparse: Union[bool, str] = "auto",
+                  depth_kind: Optional[str] = None) -> DepthPatches:
+    """Ground-truth depth into each patch camera as the patch's z-depth, 0 = invalid.
 
-    Sparse maps (LiDAR, KITTI annotated depth; ``sparse="auto"``: fewer than ``SPARSE_DENSITY`` of the
-    pixels valid) are splatted: each valid point goes to the patch pixel nearest its exact
-    projection, the nearest depth wins, collisions are counted. Dense maps are inverse-sampled
-    with nearest. Crop patches are slices either way.
+    ``depth`` (H, W) metres of kind ``depth_kind``: "z" or "distance" along the ray (default: the source
+    camera's ``default_depth_kind``; "z" for a pinhole K). Homography layouts use z' = z r_z (DESIGN.md,
+    with z the depth of ``layout.K``); ray layouts z' = rho q_z with rho the distance and q = R rhat the
+    source pixel's unit ray in the patch frame. Sparse maps (LiDAR, KITTI annotated depth; ``sparse="auto"``:
+    fewer than ``SPARSE_DENSITY`` of the pixels valid) are splatted: each valid point goes to the patch pixel
+    nearest its exact projection, the nearest depth wins, collisions are counted. Dense maps are
+    inverse-sampled with nearest. Crop patches are slices either way.
     """
     z_img = _as_depth_tensor(depth, layout)
     if sparse == "auto":
         sparse = float((z_img > 0).float().mean()) < SPARSE_DENSITY
     elif not isinstance(sparse, bool):
         raise ValueError(f"sparse must be True, False or 'auto', got {sparse!r}")
+    camera = layout.camera
+    kind = depth_kind if depth_kind is not None else ("z" if camera is None else camera.default_depth_kind)
+    if kind not in ("z", "distance"):
+        raise ValueError(f"depth_kind must be 'z' or 'distance', got {kind!r}")
+    if layout.is_ray:
+        rho = _distance(z_img, layout, kind)
+        return _splat_rays(rho, layout) if sparse else _sample_rays(rho, layout)
+    if kind == "distance" or (camera is not None and not camera.is_pinhole):
+        # the patches see the source as the pinhole K: its z-depth is the distance over |K^-1 p|
+        z_img = _pinhole_z(_distance(z_img, layout, kind), layout.K)
     return _splat_depth(z_img, layout) if sparse else _sample_depth(z_img, layout)
+
+
+def _distance(depth: torch.Tensor, layout: PatchLayout, kind: str) -> torch.Tensor:
+    """Distance along each source pixel's unit ray, (H, W) float64 (0 where invalid)."""
+    if kind == "distance":
+        return depth.double()
+    rays, valid = source_rays(layout, depth.device)
+    rz = rays[..., 2]
+    ok = valid & (rz > 0) & (depth > 0)
+    return torch.where(ok, depth.double() / torch.where(ok, rz, torch.ones_like(rz)), torch.zeros_like(rz))
+
+
+def _pinhole_z(distance: torch.Tensor, K: np.ndarray) -> torch.Tensor:
+    """z-depth of the pinhole K for distances (H, W) along its rays K^-1 p."""
+    g = pixel_grid(tuple(distance.shape), dtype=torch.float64, device=distance.device)
+    n = pixel_rays(K, g).norm(dim=-1)
+    return (distance / n).float()
+
+
+def _splat_rays(rho: torch.Tensor, layout: PatchLayout) -> DepthPatches:
+    h, w = layout.patch_size
+    rays, valid = source_rays(layout, rho.device)
+    keep = valid & (rho > 0)
+    r = rays[keep]
+    d = rho[keep]
+    N = len(layout)
+    out = torch.zeros((N, h, w), dtype=torch.float32, device=rho.device)
+    in_patch = torch.zeros(N, dtype=torch.long)
+    kept = torch.zeros(N, dtype=torch.long)
+    for i, p in enumerate(layout.patches):
+        q = r @ torch.as_tensor(p.R, dtype=torch.float64, device=rho.device).T
+        qz = q[:, 2]
+        front = qz > 0
+        safe = torch.where(front, qz, torch.ones_like(qz))
+        u = torch.floor(p.K[0, 0] * q[:, 0] / safe + p.K[0, 2] + 0.5)
+        v = torch.floor(p.K[1, 1] * q[:, 1] / safe + p.K[1, 2] + 0.5)
+        hit = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        flat = (v[hit] * w + u[hit]).long()
+        buf = torch.full((h * w,), float("inf"), dtype=torch.float64, device=rho.device)
+        buf.scatter_reduce_(0, flat, d[hit] * qz[hit], reduce="amin")
+        filled = torch.isfinite(buf)
+        in_patch[i] = int(hit.sum())
+        kept[i] = int(filled.sum())
+        out[i] = torch.where(filled, buf, torch.zeros_like(buf)).reshape(h, w).float()
+    return DepthPatches(out, in_patch, kept, in_patch - kept)
+
+
+def _sample_rays(rho: torch.Tensor, layout: PatchLayout) -> DepthPatches:
+    cam = layout.source_camera
+    rays, valid = source_rays(layout, rho.device)
+    xy, ok = patch_source_points(layout, rho.device)
+    xi = torch.floor(xy[..., 0] + 0.5)
+    if cam.wraps:
+        xi = torch.remainder(xi, cam.width)
+    xi = xi.clamp(0, cam.width - 1).long()
+    yi = torch.floor(xy[..., 1] + 0.5).clamp(0, cam.height - 1).long()
+    R = torch.as_tensor(np.stack([p.R[2] for p in layout.patches]), dtype=torch.float64, device=rho.device)
+    qz = (rays[yi, xi] * R[:, None, None, :]).sum(-1)
+    z = rho[yi, xi] * qz
+    out = torch.where(ok & valid[yi, xi] & (z > 0), z, torch.zeros_like(z)).float()
+    n_valid = (out > 0).flatten(1).sum(1).cpu()
+    return DepthPatches(out, n_valid, n_valid, torch.zeros_like(n_valid))
 
 
 def _splat_depth(z_img: torch.Tensor, layout: PatchLayout) -> DepthPatches:

@@ -3,12 +3,13 @@
 Convention (every function here): pixel centres at integer coordinates, an image of width W spans
 x in [-0.5, W - 0.5]; camera frames x right, y down, z forward; a patch camera shares the image
 camera's optical centre (X_patch = R_patch_from_image X_image). Matrices are float64 numpy arrays;
-per-pixel work takes torch tensors of any float dtype. Depth is z-depth in metres.
+per-pixel work takes torch tensors of any float dtype. Depth is z-depth in metres. A non-pinhole source
+camera (``patchwrap.cameras``) has unit rays instead of K^-1 p; its patch cameras are ``rotation_toward_ray``.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -25,7 +26,18 @@ __all__ = [
     "patch_corners",
     "footprint",
     "fraction_outside",
+    "DEFAULT_DOWN",
+    "rotation_toward_ray",
+    "rotations_toward_rays",
+    "patch_pixel_rays",
+    "patch_border_points",
+    "rotations_z",
 ]
+
+#: The "down" direction g of upright patch cameras: the source camera's +y axis unless gravity is known.
+DEFAULT_DOWN = (0.0, 1.0, 0.0)
+#: Within this angle of g (or -g) the upright x axis is undefined; the patch's planned azimuth decides it.
+_POLE_COS = float(np.cos(np.radians(1.0)))
 
 Rotation = Literal["upright", "paper"]
 
@@ -160,3 +172,82 @@ def fraction_outside(
         y = q[:, 1] / q[:, 2]
     inside = front & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
     return float(1.0 - inside.mean())
+
+
+def rotation_toward_ray(direction, down=DEFAULT_DOWN, azimuth: float = 0.0) -> np.ndarray:
+    """R_patch_from_source of an upright patch camera looking along the source ray ``direction`` (3,).
+
+    Convention: rows (x', y', d) with d = normalise(direction), x' = normalise(g x d) and y' = d x x',
+    g = ``down`` (default the source's +y: for a pinhole source this is the "upright" R of
+    ``rotation_toward``). Within 1 degree of +-g, where g x d vanishes, x' is the limit along the
+    horizontal direction of ``azimuth`` (radians, about g, 0 = the source's +z): the patch still has a
+    defined roll at the poles of a panorama.
+    """
+    return rotations_toward_rays(np.asarray(direction, np.float64)[None], down, np.array([azimuth]))[0]
+
+
+def rotations_toward_rays(directions: np.ndarray, down=DEFAULT_DOWN, azimuths: Optional[np.ndarray] = None) -> np.ndarray:
+    """``rotation_toward_ray`` for M directions (M, 3) at once (and M azimuths, radians): (M, 3, 3)."""
+    d = np.asarray(directions, np.float64).reshape(-1, 3)
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    if not np.all(np.isfinite(d)) or np.any(n <= 0):
+        raise ValueError("directions must be finite non-zero 3-vectors")
+    d = d / n
+    g = _unit_down(down)
+    x = np.cross(g, d)
+    pole = np.abs(d @ g) > _POLE_COS
+    if pole.any():
+        az = np.zeros(len(d)) if azimuths is None else np.broadcast_to(np.asarray(azimuths, np.float64), (len(d),))
+        e_fwd, e_right = _horizontal_basis(g)
+        h = np.cos(az)[:, None] * e_fwd + np.sin(az)[:, None] * e_right
+        x[pole] = np.cross(g, h[pole])
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(d, x)
+    return np.stack([x, y, d], axis=1)
+
+
+def _unit_down(down) -> np.ndarray:
+    g = np.asarray(down, np.float64).reshape(-1)
+    if g.shape != (3,) or not np.all(np.isfinite(g)) or np.linalg.norm(g) == 0:
+        raise ValueError(f"down must be a finite non-zero 3-vector (the source frame's gravity direction), got {down!r}")
+    return g / np.linalg.norm(g)
+
+
+def _horizontal_basis(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors orthogonal to g: the source's +z and +x made horizontal (forward, right)."""
+    fwd = np.array([0.0, 0.0, 1.0]) - g[2] * g
+    if np.linalg.norm(fwd) < 1e-6:
+        fwd = np.array([1.0, 0.0, 0.0]) - g[0] * g
+    fwd /= np.linalg.norm(fwd)
+    return fwd, np.cross(g, fwd)
+
+
+def patch_pixel_rays(K_patch: np.ndarray, size: tuple[int, int], *, dtype: torch.dtype = torch.float64,
+                     device=None) -> torch.Tensor:
+    """Rays K_patch^-1 (u, v, 1) of every pixel of an (h, w) patch, (h, w, 3) with z = 1."""
+    return pixel_rays(K_patch, pixel_grid(size, dtype=dtype, device=device))
+
+
+def rotations_z(angle: np.ndarray) -> np.ndarray:
+    """Rotations about the optical axis, (M, 3, 3) for M angles (radians): R_z(a) = [[cos a, -sin a, 0],
+    [sin a, cos a, 0], [0, 0, 1]]; with y down a positive angle turns the content clockwise on screen."""
+    angle = np.asarray(angle, np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def patch_border_points(size: tuple[int, int], per_side: int) -> np.ndarray:
+    """Points along the outer edge of an (h, w) patch, (4 per_side, 2), clockwise from the top-left.
+
+    Convention: pixel edges, x in [-0.5, w - 0.5] and y in [-0.5, h - 0.5], as ``patch_corners``.
+    """
+    h, w = size
+    t = np.linspace(0.0, 1.0, per_side, endpoint=False)
+    x0, x1, y0, y1 = -0.5, w - 0.5, -0.5, h - 0.5
+    top = np.stack([x0 + t * (x1 - x0), np.full_like(t, y0)], 1)
+    right = np.stack([np.full_like(t, x1), y0 + t * (y1 - y0)], 1)
+    bottom = np.stack([x1 - t * (x1 - x0), np.full_like(t, y1)], 1)
+    left = np.stack([np.full_like(t, x0), y1 - t * (y1 - y0)], 1)
+    return np.concatenate([top, right, bottom, left])

@@ -8,31 +8,33 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal, Optional, Union
 
 import cv2
 import numpy as np
-import torch
 
 from .camera import Intrinsics
+from .cameras import Camera, as_camera
 from .constraints import InputConstraints
+from .fov import DEFAULT_UNDISTORT_FOV, plan_fov_layout
 from .geometry import (
+    DEFAULT_DOWN,
     Rotation,
-    footprint,
     homography_image_to_patch,
     patch_corners,
     patch_intrinsics,
     rotation_toward,
     rotations_toward,
+    rotations_z,
 )
 from .model_input import plan_model_input
+from .patch_camera import Method, PatchCamera, PatchLayout
 
 __all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "admissible", "coverage_mask",
            "enclosed_holes", "input_scale", "DEFAULT_MAX_PATCH_PIXELS"]
 
-Method = Literal["warp", "crop", "full"]
 
 #: Patch aspect ratios W/H tried when the constraints leave the aspect free (the paper's 5.5: about 1.5).
 DEFAULT_ASPECTS = (1.0, 1.25, 1.5, 1.75, 2.0)
@@ -48,106 +50,6 @@ _MAX_PATCHES_PER_ROW = 256
 _REFINED = 6
 _REFINE_STEPS = 3
 _REFINE_SAMPLES = 33
-
-
-@dataclass(frozen=True, eq=False)
-class PatchCamera:
-    """One patch: a virtual camera sharing the image camera's optical centre.
-
-    ``center`` (x, y) image pixels; ``size`` (h, w); ``K`` the patch intrinsics; ``R`` =
-    R_patch_from_image; ``H`` = K R K_image^-1 (image to patch pixels); ``crop_offset`` (x0, y0),
-    the image pixel of the patch's top-left pixel, for crop patches (R = I), else None.
-    """
-
-    center: tuple[float, float]
-    size: tuple[int, int]
-    K: np.ndarray
-    R: np.ndarray
-    H: np.ndarray
-    crop_offset: Optional[tuple[int, int]] = None
-
-    @property
-    def focal(self) -> float:
-        return float(self.K[0, 0])
-
-    @property
-    def is_crop(self) -> bool:
-        return self.crop_offset is not None
-
-    def footprint(self) -> np.ndarray:
-        """The patch's four corners in the image, (4, 2), clockwise from the top-left."""
-        return footprint(self.H, self.size)[0]
-
-
-@dataclass(frozen=True, eq=False)
-class PatchLayout:
-    """The patch cameras of one image: what extraction and merging read.
-
-    ``coverage`` is the fraction of image pixels at least one patch sees. ``model_view`` = (resized,
-    input_size, focal): what the network sees of each patch, when that is not the patch itself (the whole
-    image resized to the render focal for ``method="full"``, a fixed input size, padding to the stride).
-    ``notes``: what the planner decided for the caller to know (a default pixel bound that applied).
-    """
-
-    image_size: tuple[int, int]
-    K: np.ndarray
-    patches: tuple[PatchCamera, ...]
-    method: Method
-    rotation: Rotation = "upright"
-    padding: float = 0.0
-    coverage: float = field(default=float("nan"))
-    model_view: Optional[tuple[tuple[int, int], tuple[int, int], float]] = None
-    notes: tuple[str, ...] = ()
-
-    def __len__(self) -> int:
-        return len(self.patches)
-
-    def __iter__(self) -> Iterator[PatchCamera]:
-        return iter(self.patches)
-
-    def __getitem__(self, i: int) -> PatchCamera:
-        return self.patches[i]
-
-    @property
-    def patch_size(self) -> tuple[int, int]:
-        return self.patches[0].size
-
-    @property
-    def focal(self) -> float:
-        return self.patches[0].focal
-
-    def K_patches(self, *, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
-        """Patch intrinsics stacked, (N, 3, 3)."""
-        return torch.as_tensor(np.stack([p.K for p in self.patches]), dtype=dtype, device=device)
-
-    def homographies(self, *, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
-        """Image-to-patch homographies stacked, (N, 3, 3)."""
-        return torch.as_tensor(np.stack([p.H for p in self.patches]), dtype=dtype, device=device)
-
-    def describe(self) -> str:
-        """One line on what the model saw: patches, their size and focal, and any resize or padding on the way in."""
-        h, w = self.patch_size
-        H_img, W_img = self.image_size
-        seen = ""
-        if self.model_view is not None:
-            (hr, wr), (hi, wi), f_in = self.model_view
-            resized = (hr, wr) != (h, w)
-            padded = (hi, wi) != (hr, wr)
-            parts = []
-            if resized:
-                parts.append(f"resized to {hr}x{wr} at f'={f_in:.1f}")
-            if padded:
-                parts.append(f"padded to {hi}x{wi}")
-            if parts:
-                each = "" if self.method == "full" or len(self) == 1 else "each "
-                seen = f", {each}{' and '.join(parts)} for the model"
-        if self.method == "full":
-            if not seen:
-                seen = f" at f'={self.focal:.1f}"
-            return f"full layout: 1 patch: the whole {H_img}x{W_img} image{seen}"
-        n = len(self)
-        return (f"{self.method} layout: {n} {'patch' if n == 1 else 'patches'} of {h}x{w} at f'={self.focal:.1f}"
-                f"{seen} covering {100 * self.coverage:.1f}% of the {H_img}x{W_img} image")
 
 
 def make_patch(
@@ -168,7 +70,7 @@ def make_patch(
     if method == "warp":
         f = float(K_image[1, 1]) if focal is None else float(focal)
         K_patch = patch_intrinsics(size, f)
-        R = _rotations_z(np.array([float(roll)]))[0] @ rotation_toward(K_image, center, rotation)
+        R = rotations_z(np.array([float(roll)]))[0] @ rotation_toward(K_image, center, rotation)
         return PatchCamera((float(center[0]), float(center[1])), (h, w), K_patch, R,
                            homography_image_to_patch(K_patch, R, K_image))
     if roll != 0.0:
@@ -214,13 +116,6 @@ class _Shape:
     rotation: Rotation
 
 
-def _rotations_z(angle: np.ndarray) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    R = np.zeros(angle.shape + (3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-    return R
-
-
 def _patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: _Shape,
                     roll: Optional[np.ndarray] = None) -> np.ndarray:
     """(M, 3, 3) maps patch pixels -> image pixels (H^-1) for M centres (and M rolls, radians)."""
@@ -234,7 +129,7 @@ def _patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: _Shape,
     Kp_inv = np.linalg.inv(patch_intrinsics(shape.size, shape.focal))
     R = rotations_toward(K_image, centers, shape.rotation)
     if roll is not None:
-        R = _rotations_z(np.asarray(roll, np.float64)) @ R
+        R = rotations_z(np.asarray(roll, np.float64)) @ R
     return K_image @ np.transpose(R, (0, 2, 1)) @ Kp_inv
 
 
@@ -501,11 +396,20 @@ def plan_layout(
     num_patches: Optional[int] = None,
     focal: Optional[float] = None,
     rows: int = 1,
-    padding: float = 0.0,
+    padding: Optional[float] = None,
     rotation: Rotation = "upright",
     max_patch_pixels: Union[int, Literal["auto"], None] = "auto",
+    down=DEFAULT_DOWN,
+    undistort_fov: float = DEFAULT_UNDISTORT_FOV,
 ) -> PatchLayout:
     """Plan the patch cameras for an image of ``image_size`` = (H, W) seen by ``K``.
+
+    ``K`` is a pinhole 3x3 matrix / ``Intrinsics``, or any camera of ``patchwrap.cameras`` (its size must be
+    ``image_size``). Pinhole sources (and OpenCV without distortion) are planned as below; other cameras over
+    their field of view (``patchwrap.fov``: greedy placement of upright patches about ``down``, the source's +y
+    unless gravity is known). ``method="undistort"`` is one rectified square view of ``undistort_fov`` degrees
+    along the optical axis; ``"crop"`` and ``"full"`` of a non-pinhole source see it as the pinhole of its
+    on-axis resolution (``camera.pinhole_K()``), as users do without patchwrap.
 
     Centres lie on ``rows`` horizontal lines, uniformly spaced from the leftmost to the rightmost
     admissible centre (the footprint inside the image, or at most ``padding`` of the patch
@@ -521,7 +425,7 @@ def plan_layout(
     """
     layout = _plan_layout(image_size, K, constraints=constraints, method=method, patch_size=patch_size,
                           num_patches=num_patches, focal=focal, rows=rows, padding=padding, rotation=rotation,
-                          max_patch_pixels=max_patch_pixels)
+                          max_patch_pixels=max_patch_pixels, down=down, undistort_fov=undistort_fov)
     for note in layout.notes:
         warnings.warn(note, UserWarning, stacklevel=2)
     return layout
@@ -557,19 +461,47 @@ def _budget(c: InputConstraints, max_patch_pixels, patch_size, method: Method) -
 
 def _plan_layout(
     image_size, K, *, constraints=None, method: Method = "warp", patch_size=None, num_patches=None, focal=None,
-    rows: int = 1, padding: float = 0.0, rotation: Rotation = "upright", max_patch_pixels="auto",
+    rows: int = 1, padding: Optional[float] = None, rotation: Rotation = "upright", max_patch_pixels="auto",
+    down=DEFAULT_DOWN, undistort_fov: float = DEFAULT_UNDISTORT_FOV,
 ) -> PatchLayout:
     """plan_layout without warnings: what it would warn about is in the layout's ``notes``."""
     from .validation import check_intrinsics, check_intrinsics_fit, check_layout_args, check_max_patch_pixels
 
-    K_image = check_intrinsics(K, "K")
     c = constraints if constraints is not None else InputConstraints()
     image_size, patch_size = check_layout_args(
         image_size=image_size, method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
         rows=rows, padding=padding, rotation=rotation, constraints=c,
     )
     max_patch_pixels = check_max_patch_pixels(max_patch_pixels)
+    camera = None
+    if isinstance(K, Camera):
+        camera = as_camera(K, image_size, "camera")
+        if method == "undistort" or (not camera.is_pinhole and method == "warp"):
+            budget, _ = _budget(c, max_patch_pixels, patch_size, "warp")
+            layout = plan_fov_layout(camera, constraints=c, method=method, patch_size=patch_size,
+                                     num_patches=num_patches, focal=focal, padding=padding, down=down, budget=budget,
+                                     undistort_fov=undistort_fov)
+            object.__setattr__(layout, "model_view", _model_view(layout, c))
+            return layout
+        K = camera.pinhole_K()
+    elif method == "undistort":
+        camera = as_camera(K, image_size, "K")
+        return _plan_layout(image_size, camera, constraints=c, method=method, patch_size=patch_size,
+                            num_patches=num_patches, focal=focal, padding=padding, max_patch_pixels=max_patch_pixels,
+                            down=down, undistort_fov=undistort_fov)
+    K_image = check_intrinsics(K, "K")
     check_intrinsics_fit(K_image, image_size, "K")
+    padding = 0.0 if padding is None else padding
+    layout = _plan_homography_layout(image_size, K_image, c, method, patch_size, num_patches, focal, rows, padding,
+                                     rotation, max_patch_pixels)
+    if camera is not None:
+        object.__setattr__(layout, "camera", camera)
+    return layout
+
+
+def _plan_homography_layout(image_size, K_image, c: InputConstraints, method: Method, patch_size, num_patches,
+                            focal, rows: int, padding: float, rotation: Rotation, max_patch_pixels) -> PatchLayout:
+    """The planner of pinhole sources (module docstring of ``plan_layout``)."""
     if method == "full":
         H_img, W_img = image_size
         patch = make_patch(K_image, ((W_img - 1) / 2, (H_img - 1) / 2), image_size, method="crop")

@@ -17,6 +17,7 @@ import torch
 
 from .geometry import footprint
 from .layout import PatchLayout
+from .ray_maps import patch_boxes, source_rays
 
 __all__ = ["merge_patches", "MergedDepth", "Weight", "footprint_box"]
 
@@ -49,6 +50,46 @@ def footprint_box(H: np.ndarray, size: tuple[int, int], image_size: tuple[int, i
     return x0, x1, y0, y1
 
 
+def _patch_coordinates(layout: PatchLayout, device):
+    """Per patch: (box of image slices or None, u, v, 1 / q_z, in front) over the box's pixels, float64.
+
+    Homography layouts: q = H p, so u = q_x / q_z and z = z' / q_z is the image z-depth. Ray layouts: q = R rhat
+    for each source pixel's unit ray rhat, u = pi(K' q), and z' / q_z is the distance along rhat. Patch
+    coordinates are float64: at the far edges of wide patches the log-weight is about -200 and float32
+    coordinates would shift the weights between patches by 1e-4.
+    """
+    h, w = layout.patch_size
+    H_img, W_img = layout.image_size
+    if layout.is_ray:
+        rays, valid = source_rays(layout, device)
+        for p, (x0, x1, y0, y1) in zip(layout.patches, patch_boxes(layout)):
+            if x1 <= x0 or y1 <= y0:
+                yield None, None, None, None, None
+                continue
+            box = (slice(y0, y1), slice(x0, x1))
+            q = rays[box] @ torch.as_tensor(p.R, dtype=torch.float64, device=device).T
+            qz = q[..., 2]
+            front = valid[box] & (qz > 0)
+            inv = 1.0 / torch.where(front, qz, torch.ones_like(qz))
+            u = p.K[0, 0] * q[..., 0] * inv + p.K[0, 2]
+            v = p.K[1, 1] * q[..., 1] * inv + p.K[1, 2]
+            yield box, u, v, inv, front
+        return
+    for p in layout.patches:
+        x0, x1, y0, y1 = footprint_box(p.H, (h, w), (H_img, W_img))
+        if x1 <= x0 or y1 <= y0:
+            yield None, None, None, None, None
+            continue
+        xs = torch.arange(x0, x1, dtype=torch.float64, device=device)
+        ys = torch.arange(y0, y1, dtype=torch.float64, device=device)[:, None]
+        Hm = p.H
+        r_z = Hm[2, 0] * xs + (Hm[2, 1] * ys + Hm[2, 2])
+        inv = 1.0 / r_z
+        u = (Hm[0, 0] * xs + (Hm[0, 1] * ys + Hm[0, 2])) * inv
+        v = (Hm[1, 0] * xs + (Hm[1, 1] * ys + Hm[1, 2])) * inv
+        yield (slice(y0, y1), slice(x0, x1)), u, v, inv, r_z > 0
+
+
 def _log_weight(weight: Weight, u: torch.Tensor, v: torch.Tensor, h: int, w: int) -> torch.Tensor:
     if weight == "gaussian":
         return -((u - (w - 1) / 2) ** 2 + (v - (h - 1) / 2) ** 2) / (w + h)
@@ -65,6 +106,10 @@ def merge_patches(
     confidence: Optional[torch.Tensor] = None,
 ) -> MergedDepth:
     """Merge (N, h, w) patch z-depths into the image camera of ``layout``.
+
+    The result is the z-depth of the camera ``layout.K`` for homography layouts (pinhole sources, crops,
+    ``full``) and the distance along each source pixel's ray for ray layouts (``layout.depth_kind``); source
+    pixels the camera does not see (``camera.valid_mask()``) stay invalid.
 
     Patch pixels with depth <= 0 or non-finite are not merged. ``weight``: ``"gaussian"`` (eq. 14,
     centred on K_patch's principal point), ``"uniform"`` or a callable ``(u, v, h, w) -> log-weight``
@@ -102,20 +147,10 @@ def merge_patches(
         conf = confidence.to(device=device, dtype=acc)
         conf = torch.where(torch.isfinite(conf) & (conf > 0), conf, 0.0).reshape(N, -1)
     cu, cv, inv_norm = (w - 1) / 2, (h - 1) / 2, 1.0 / (w + h)
-    for i, p in enumerate(layout.patches):
-        x0, x1, y0, y1 = footprint_box(p.H, (h, w), (H_img, W_img))
-        if x1 <= x0 or y1 <= y0:
+    for i, (box, u, v, inv, ok) in enumerate(_patch_coordinates(layout, device)):
+        if box is None:
             continue
-        # patch coordinates in float64: at the far edges of wide patches the log-weight is about
-        # -200 and float32 coordinates would shift the weights between patches by 1e-4
-        xs = torch.arange(x0, x1, dtype=torch.float64, device=device)
-        ys = torch.arange(y0, y1, dtype=torch.float64, device=device)[:, None]
-        Hm = p.H
-        r_z = Hm[2, 0] * xs + (Hm[2, 1] * ys + Hm[2, 2])
-        inv = 1.0 / r_z
-        u = (Hm[0, 0] * xs + (Hm[0, 1] * ys + Hm[0, 2])) * inv
-        v = (Hm[1, 0] * xs + (Hm[1, 1] * ys + Hm[1, 2])) * inv
-        ok = (r_z > 0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+        ok = ok & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
         flat = (torch.floor(v + 0.5).clamp_(0, h - 1) * w + torch.floor(u + 0.5).clamp_(0, w - 1)).long()
         zp = depths[i][flat]
         ok &= zp > 0
@@ -130,7 +165,6 @@ def merge_patches(
             lw = lw + torch.log(c.clamp_min(torch.finfo(acc).tiny))
         ok &= torch.isfinite(lw)
         lw = lw.masked_fill(~ok, -math.inf)
-        box = (slice(y0, y1), slice(x0, x1))
         m_box, c_box, ref_box = m[box], count[box], z_ref[box]
         m_new = torch.maximum(m_box, lw)
         m_safe = torch.where(torch.isfinite(m_new), m_new, 0.0)

@@ -10,7 +10,7 @@ image z-depth up to resampling: the end-to-end check of the geometry.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -35,16 +35,34 @@ def _rays(K: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
     return pixel_rays(K, pixel_grid(size, dtype=torch.float64))
 
 
-def render_scene(image_size: tuple[int, int], K: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """Image (3, H, W) float32 in [0, 1] and true z-depth (H, W) float64 of the scene seen by K."""
-    K_np = check_intrinsics(K, "K")
-    rays = _rays(K_np, image_size)
+def render_scene(image_size: tuple[int, int], camera: Any, depth_kind: Optional[str] = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image (3, H, W) float32 in [0, 1] and true depth (H, W) float64 of the scene seen by ``camera``.
+
+    ``camera``: a pinhole K or any ``patchwrap.cameras`` camera. ``depth_kind`` "z" (the default for a K) or
+    "distance" (default: the camera's own kind); z is 0 at and past 90 degrees off axis, and both are 0 (the
+    image black) where the camera sees nothing.
+    """
+    from .cameras import Camera, as_camera
+
+    if isinstance(camera, Camera):
+        cam = as_camera(camera, image_size, "camera")
+        rays, valid = cam.pixel_rays(dtype=torch.float64)
+        valid = valid & torch.as_tensor(cam.valid_mask())
+        kind = depth_kind or cam.default_depth_kind
+    else:
+        rays = _rays(check_intrinsics(camera, "K"), image_size)
+        valid = torch.ones(tuple(image_size), dtype=torch.bool)
+        kind = depth_kind or "z"
+    if kind not in ("z", "distance"):
+        raise ValueError(f"depth_kind must be 'z' or 'distance', got {depth_kind!r}")
     dist = scene_distance(rays)
-    z = dist / rays.norm(dim=-1)
     n = rays / rays.norm(dim=-1, keepdim=True)
+    depth = dist if kind == "distance" else dist * n[..., 2]
+    depth = torch.where(valid & (depth > 0), depth, torch.zeros_like(depth))
     texture = 0.5 + 0.25 * torch.sin(40.0 * n[..., 0]) * torch.cos(40.0 * n[..., 1])
     image = torch.stack([dist / DISTANCE_SCALE, texture, 1.0 - dist / DISTANCE_SCALE * 0.8]).float()
-    return image.clamp(0.0, 1.0), z
+    return torch.where(valid, image.clamp(0.0, 1.0), torch.zeros_like(image)), depth
 
 
 class DistanceOracle(torch.nn.Module):

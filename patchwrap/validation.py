@@ -10,10 +10,12 @@ import torch
 
 from .camera import Intrinsics
 from .constraints import InputConstraints
+from .fov import DEFAULT_FOV_PADDING
 
 __all__ = [
     "check_intrinsics",
     "check_intrinsics_batch",
+    "check_cameras_batch",
     "check_layout_args",
     "check_layout_options",
     "check_image",
@@ -23,7 +25,7 @@ __all__ = [
     "ROTATIONS",
 ]
 
-METHODS = ("warp", "crop", "full")
+METHODS = ("warp", "crop", "full", "undistort")
 ROTATIONS = ("upright", "paper")
 
 
@@ -149,8 +151,10 @@ def check_layout_options(
                              "resize the image explicitly to change scale")
     if isinstance(rows, bool) or not isinstance(rows, (int, np.integer)) or rows < 1:
         raise ValueError(f"rows must be a positive integer, got {rows!r}")
-    if isinstance(padding, bool) or not isinstance(padding, (int, float)) or not (0.0 <= padding < 1.0):
-        raise ValueError(f"padding must be a fraction in [0, 1), got {padding!r}")
+    if padding is not None and (isinstance(padding, bool) or not isinstance(padding, (int, float))
+                                or not (0.0 <= padding < 1.0)):
+        raise ValueError(f"padding must be a fraction in [0, 1) or None (0 for pinhole sources, "
+                         f"{DEFAULT_FOV_PADDING} for other cameras), got {padding!r}")
     if method == "full" and any(v is not None for v in (patch_size, num_patches, focal)):
         raise ValueError("method='full' runs the model on the whole image: patch_size, num_patches and focal must be None")
     return patch_size
@@ -195,3 +199,23 @@ def check_image(image: Any, name: str = "image") -> tuple[torch.Tensor, bool, bo
     if t.shape[-2] < 1 or t.shape[-1] < 1:
         raise ValueError(f"{name} is empty, shape {tuple(t.shape)}")
     return t, was_numpy, batched
+
+
+def check_cameras_batch(camera: Any, batch: int, image_size: tuple[int, int], name: str = "camera") -> list[Any]:
+    """A camera per image of size (H, W): pinhole Ks become float64 3x3 arrays (checked to fit the image),
+    ``patchwrap.cameras`` cameras are checked to have the image's size. One camera (shared), a (B, 3, 3) K,
+    or a sequence of B of either."""
+    from .cameras import Camera, as_camera
+
+    if isinstance(camera, Camera):
+        return [as_camera(camera, image_size, name)] * batch
+    if isinstance(camera, (list, tuple)) and camera and any(isinstance(c, Camera) for c in camera):
+        if len(camera) != batch:
+            raise ValueError(f"{name} must be one camera or one per image ({batch}), got {len(camera)}")
+        return [check_cameras_batch(c, 1, image_size, f"{name}[{i}]")[0] for i, c in enumerate(camera)]
+    if isinstance(camera, dict):
+        return [as_camera(camera, image_size, name)] * batch
+    Ks = check_intrinsics_batch(camera, batch, name)
+    for i, K in enumerate(Ks):
+        check_intrinsics_fit(K, image_size, name if len(Ks) == 1 or Ks[0] is K else f"{name}[{i}]")
+    return Ks

@@ -8,6 +8,7 @@ within a tolerance; ``patchwrap.cache``) and converts inputs and outputs (numpy 
 from __future__ import annotations
 
 import inspect
+import math
 import os
 import sys
 import threading
@@ -16,18 +17,22 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Optional, Union
 
+import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .adapter import CallableAdapter, PatchModel, as_patch_model, model_device
 from .cache import ToleranceCache
+from .cameras import Camera
 from .constraints import InputConstraints
+from .depth_kinds import DepthKind, as_depth_kind, camera_cache_key, default_depth_kind, point_map
 from .extract import extract_patch_batch
-from .geometry import Rotation
+from .fov import DEFAULT_UNDISTORT_FOV
+from .geometry import DEFAULT_DOWN, Rotation
 from .layout import Method, PatchLayout, _plan_layout, input_scale
 from .merge import MergedDepth, Weight, merge_patches
 from .model_input import plan_model_input
-from .validation import check_image, check_intrinsics_batch, check_intrinsics_fit, check_layout_options, check_max_patch_pixels
+from .validation import check_cameras_batch, check_image, check_layout_options, check_max_patch_pixels
 
 __all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model",
            "DEFAULT_BATCH_PIXELS", "batch_patches"]
@@ -65,13 +70,23 @@ class WrapperSettings(BaseModel):
     num_patches: Optional[int] = Field(None, ge=1)
     focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
     rows: int = Field(1, ge=1)
-    padding: float = Field(0.0, ge=0.0, lt=1.0)
+    padding: Optional[float] = Field(None, ge=0.0, lt=1.0)
     rotation: Rotation = "upright"
     batch_size: Union[Literal["auto"], int] = "auto"
     max_patch_pixels: Union[Literal["auto"], int, None] = "auto"
     weight: Union[Literal["gaussian", "uniform"], Callable] = "gaussian"
     dtype: Optional[Literal["float32", "float16", "bfloat16"]] = None
     invalid_depth: Literal["raise", "mask"] = "raise"
+    depth_kind: Optional[DepthKind] = None
+    down: tuple[float, float, float] = DEFAULT_DOWN
+    undistort_fov: float = Field(DEFAULT_UNDISTORT_FOV, ge=1.0, lt=179.0)
+
+    @field_validator("down")
+    @classmethod
+    def _down(cls, v):
+        if not all(math.isfinite(x) for x in v) or not any(v):
+            raise ValueError(f"down must be a finite non-zero 3-vector (gravity in the source frame), got {v!r}")
+        return v
 
     @field_validator("batch_size")
     @classmethod
@@ -95,15 +110,28 @@ class WrapperSettings(BaseModel):
 
 @dataclass
 class DepthPrediction:
-    """Merged prediction: ``depth`` (H, W) or (B, H, W) float32 metres, 0 where not ``valid``;
-    ``coverage`` patches per pixel; ``spread`` weighted std of the overlapping estimates;
-    ``layout`` a PatchLayout (a list for a batch)."""
+    """Merged prediction: ``depth`` (H, W) or (B, H, W) float32 metres of kind ``depth_kind`` ("z": z-depth,
+    "distance": along each pixel's ray), 0 where not ``valid``; ``coverage`` patches per pixel; ``spread``
+    weighted std of the overlapping estimates; ``layout`` a PatchLayout (a list for a batch)."""
 
     depth: Any
     valid: Any
     coverage: Any
     spread: Any
     layout: Union[PatchLayout, list[PatchLayout]]
+    depth_kind: DepthKind = "z"
+
+    def points(self) -> Any:
+        """The point map in the source camera frame, (H, W, 3) or (B, H, W, 3) metres, 0 where not valid
+        (x right, y down, z forward; numpy or torch like ``depth``)."""
+        layouts = self.layout if isinstance(self.layout, list) else [self.layout]
+        depth = torch.as_tensor(self.depth).reshape(len(layouts), *layouts[0].image_size)
+        valid = torch.as_tensor(self.valid).reshape(depth.shape)
+        out = torch.stack([point_map(d, v, lay.source_camera, self.depth_kind)
+                           for d, v, lay in zip(depth.cpu(), valid.cpu(), layouts)])
+        if not isinstance(self.layout, list):
+            out = out[0]
+        return out.numpy() if isinstance(self.depth, np.ndarray) else out.to(self.depth.device)
 
 
 def _split_output(out: Any, b: int, size: tuple[int, int],
@@ -145,8 +173,12 @@ def predict_patches(
     settings: WrapperSettings,
     device: torch.device,
     on_masked: Optional[Callable[[int], None]] = None,
+    depth_kind: Optional[DepthKind] = None,
 ) -> list[MergedDepth]:
     """Run ``model`` on every patch of ``layouts`` (one per image of ``images`` (B, 3, H, W)) and merge.
+
+    The merged depth is of kind ``depth_kind`` (default: the source camera's, "z" for pinhole and OpenCV
+    sources, "distance" for fisheyes and panoramas; ``depth_kinds.as_depth_kind``).
 
     Patches of all images go through the model in batches of ``settings.batch_size`` (``"auto"``:
     ``batch_patches``); outputs are checked, cropped/resized back to the patch (``plan_model_input``) and
@@ -195,7 +227,8 @@ def predict_patches(
         for b, lay in zip(members, lays):
             n = len(lay)
             conf = None if conf_out is None else conf_out[offset : offset + n]
-            results[b] = merge_patches(depth_out[offset : offset + n], lay, weight=settings.weight, confidence=conf)
+            merged = merge_patches(depth_out[offset : offset + n], lay, weight=settings.weight, confidence=conf)
+            results[b] = as_depth_kind(merged, lay, depth_kind or default_depth_kind(lay))
             offset += n
     return results  # type: ignore[return-value]
 
@@ -229,7 +262,7 @@ class PatchWrapper:
         num_patches: Optional[int] = None,
         focal: Optional[float] = None,
         rows: int = 1,
-        padding: float = 0.0,
+        padding: Optional[float] = None,
         rotation: Rotation = "upright",
         batch_size: Union[int, Literal["auto"]] = "auto",
         max_patch_pixels: Union[int, Literal["auto"], None] = "auto",
@@ -237,6 +270,9 @@ class PatchWrapper:
         weight: Weight = "gaussian",
         dtype: Union[str, torch.dtype, None] = None,
         invalid_depth: Literal["raise", "mask"] = "raise",
+        depth_kind: Optional[DepthKind] = None,
+        down: Sequence[float] = DEFAULT_DOWN,
+        undistort_fov: float = DEFAULT_UNDISTORT_FOV,
     ) -> None:
         if not callable(model):
             raise TypeError(f"model must be callable (a torch.nn.Module or a function), got {type(model).__name__}")
@@ -255,7 +291,7 @@ class PatchWrapper:
         self.settings = WrapperSettings(
             method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows, padding=padding,
             rotation=rotation, batch_size=batch_size, max_patch_pixels=max_patch_pixels, weight=weight, dtype=dtype,
-            invalid_depth=invalid_depth,
+            invalid_depth=invalid_depth, depth_kind=depth_kind, down=tuple(down), undistort_fov=undistort_fov,
         )
         self.device = torch.device(device) if device is not None else model_device(model)
         self._call = as_patch_model(model)
@@ -307,25 +343,31 @@ class PatchWrapper:
                             f"{', '.join(sorted(wrapper_names))}")
         return cls(adapter_cls(model, **adapter_opts), **wrapper_opts)
 
-    def plan(self, image_size: tuple[int, int], K: Any, constraints: Optional[InputConstraints] = None) -> PatchLayout:
-        """The layout for an image of ``image_size`` = (H, W) seen by ``K``, under ``constraints`` (default:
-        the current ones). Cached per (size, constraints) and K within a relative 1e-7 (``patchwrap.cache``)."""
-        return self._layout(image_size, K, self.constraints if constraints is None else constraints)
-
-    def _layout(self, image_size: tuple[int, int], K: Any, constraints: InputConstraints) -> PatchLayout:
-        (K_np,) = check_intrinsics_batch(K, 1)
+    def plan(self, image_size: tuple[int, int], camera: Any, constraints: Optional[InputConstraints] = None
+             ) -> PatchLayout:
+        """The layout for an image of ``image_size`` = (H, W) seen by ``camera`` (a 3x3 K, ``Intrinsics`` or a
+        ``patchwrap.cameras`` camera), under ``constraints`` (default: the current ones). Cached per (size,
+        constraints, camera model) and the camera's parameters within a relative 1e-7 (``patchwrap.cache``)."""
         size = (int(image_size[0]), int(image_size[1]))
-        check_intrinsics_fit(K_np, size, "K")
+        (cam,) = check_cameras_batch(camera, 1, size, "camera" if isinstance(camera, (Camera, dict)) else "K")
+        return self._layout(size, cam, self.constraints if constraints is None else constraints)
+
+    def _layout(self, size: tuple[int, int], camera: Any, constraints: InputConstraints) -> PatchLayout:
         s = self.settings
         planned = []
+        if isinstance(camera, Camera):
+            exact, arrays = camera_cache_key(camera)
+        else:
+            exact, arrays = ("K",), (camera,)
 
         def build() -> PatchLayout:
             planned.append(True)
-            return _plan_layout(size, K_np, constraints=constraints, method=s.method, patch_size=s.patch_size,
+            return _plan_layout(size, camera, constraints=constraints, method=s.method, patch_size=s.patch_size,
                                 num_patches=s.num_patches, focal=s.focal, rows=s.rows, padding=s.padding,
-                                rotation=s.rotation, max_patch_pixels=s.max_patch_pixels)
+                                rotation=s.rotation, max_patch_pixels=s.max_patch_pixels, down=s.down,
+                                undistort_fov=s.undistort_fov)
 
-        layout = self._layouts.get((size, constraints), (K_np,), build)
+        layout = self._layouts.get((size, constraints, exact), arrays, build)
         if planned:
             for note in layout.notes:
                 self._warn_once("pixel_bound", note + " (warned once per wrapper)", UserWarning)
@@ -337,18 +379,38 @@ class PatchWrapper:
                             RuntimeWarning)
         return layout
 
-    def predict(self, image: Any, K: Any) -> DepthPrediction:
-        """Merged metric depth of ``image`` seen by ``K``.
+    def predict(self, image: Any, camera: Any = None, *, K: Any = None,
+                depth_kind: Optional[DepthKind] = None) -> DepthPrediction:
+        """Merged metric depth of ``image`` seen by ``camera``.
 
         ``image``: numpy (H, W, 3) uint8 RGB (or float in [0, 1]), torch (3, H, W) / (B, 3, H, W)
-        uint8 or float in [0, 1]. ``K``: 3x3 array/tensor, (B, 3, 3), or Intrinsics. numpy in ->
-        numpy out; torch in -> torch out on the input's device.
+        uint8 or float in [0, 1]. ``camera``: a pinhole 3x3 K (array/tensor, (B, 3, 3)), ``Intrinsics``, or
+        any camera of ``patchwrap.cameras`` (``Fisheye``, ``Mei``, ``OpenCV``, ``Equirectangular``, or a list
+        of B cameras); ``K=`` is the same argument under its pinhole name. ``depth_kind``: "z" or "distance"
+        (default: the wrapper's, else the camera's: "z" for pinhole and OpenCV, "distance" for fisheyes and
+        panoramas, where z is undefined past 90 degrees). numpy in -> numpy out; torch in -> torch out on the
+        input's device.
         """
+        if K is not None and camera is not None:
+            raise TypeError("give the camera once: predict(image, camera) or predict(image, K=K)")
+        camera = K if camera is None else camera
+        if camera is None:
+            raise TypeError("predict() needs the camera: predict(image, K) with a 3x3 K, or a patchwrap.cameras camera")
+        if depth_kind is not None and depth_kind not in ("z", "distance"):
+            raise ValueError(f"depth_kind must be 'z', 'distance' or None, got {depth_kind!r}")
         batch, was_numpy, batched = check_image(image, "image")
-        Ks = check_intrinsics_batch(K, batch.shape[0], "K")
         H_img, W_img = batch.shape[-2:]
+        is_model = isinstance(camera, (Camera, dict)) or (isinstance(camera, (list, tuple)) and
+                                                           any(isinstance(c, Camera) for c in camera))
+        cams = check_cameras_batch(camera, batch.shape[0], (H_img, W_img), "camera" if is_model else "K")
         constraints = self.constraints
-        layouts = [self._layout((H_img, W_img), k, constraints) for k in Ks]
+        layouts = [self._layout((H_img, W_img), k, constraints) for k in cams]
+        kind = depth_kind or self.settings.depth_kind
+        kinds = {kind or default_depth_kind(lay) for lay in layouts}
+        if len(kinds) > 1:
+            raise ValueError("the cameras of one batch default to different depth kinds: pass depth_kind='z' or "
+                             "'distance'")
+        kind = kinds.pop()
         masked = [0]
 
         def on_masked(n: int) -> None:
@@ -358,7 +420,8 @@ class PatchWrapper:
         try:
             with torch.no_grad():
                 merged = predict_patches(self._call, batch, layouts, constraints=constraints,
-                                         settings=self.settings, device=self.device, on_masked=on_masked)
+                                         settings=self.settings, device=self.device, on_masked=on_masked,
+                                         depth_kind=kind)
         finally:
             self._leave_eval()
         if masked[0]:
@@ -367,7 +430,18 @@ class PatchWrapper:
             self._warn_once("invalid_depth", f"masking {masked[0]} patch pixels where the model returned non-finite "
                             "or non-positive depth (warned once per wrapper; the total so far is in "
                             "PatchWrapper.masked_pixels)", RuntimeWarning)
-        return self._package(merged, layouts, image, was_numpy, batched)
+        self._warn_kind(merged, layouts, kind)
+        return self._package(merged, layouts, image, was_numpy, batched, kind)
+
+    def _warn_kind(self, merged: list[MergedDepth], layouts: list[PatchLayout], kind: str) -> None:
+        if kind != "z":
+            return
+        for lay in layouts:
+            if lay.camera is not None and not lay.camera.is_pinhole and lay.camera.max_angle >= math.pi / 2:
+                self._warn_once("z_past_90", "z-depth is undefined for rays at or past 90 degrees off axis: those "
+                                f"pixels of the {lay.camera.model} camera are masked (valid=False); ask for "
+                                "depth_kind='distance' to keep them (warned once per wrapper)", RuntimeWarning)
+                return
 
     __call__ = predict
 
@@ -387,11 +461,11 @@ class PatchWrapper:
 
     @staticmethod
     def _package(merged: list[MergedDepth], layouts: list[PatchLayout], image: Any, was_numpy: bool,
-                 batched: bool) -> DepthPrediction:
+                 batched: bool, kind: str = "z") -> DepthPrediction:
         fields = {}
         for name in ("depth", "valid", "coverage", "spread"):
             t = torch.stack([getattr(m, name) for m in merged])
             if not batched:
                 t = t[0]
             fields[name] = t.cpu().numpy() if was_numpy else t.to(image.device)
-        return DepthPrediction(**fields, layout=layouts if batched else layouts[0])
+        return DepthPrediction(**fields, layout=layouts if batched else layouts[0], depth_kind=kind)

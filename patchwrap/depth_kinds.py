@@ -1,0 +1,107 @@
+"""Depth kinds: z-depth or distance along the ray (DESIGN.md "Any camera"), and conversions between them.
+
+The quantity every camera shares is the distance rho = ||X|| along a pixel's unit ray rhat; a pinhole's
+z-depth is rho * rhat_z, undefined at or past 90 degrees off axis. A merge returns z of ``layout.K`` for
+homography layouts and rho for ray layouts (``PatchLayout.depth_kind``); ``as_depth_kind`` turns it into
+what the caller asked for, keeps only the pixels the source camera sees, and masks z where rhat_z <= 0.
+
+Convention: source pixels with integer centres; camera frame x right, y down, z forward; metres.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Hashable
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+import torch
+
+from .cameras import Camera
+from .geometry import pixel_grid, pixel_rays
+
+if TYPE_CHECKING:
+    from .patch_camera import PatchLayout
+    from .merge import MergedDepth
+
+__all__ = ["DepthKind", "DEPTH_KINDS", "default_depth_kind", "as_depth_kind", "point_map", "camera_cache_key"]
+
+DepthKind = Literal["z", "distance"]
+DEPTH_KINDS = ("z", "distance")
+_INTRINSICS = ("fx", "fy", "cx", "cy")
+
+
+def default_depth_kind(layout: PatchLayout) -> DepthKind:
+    """The source camera's own kind: "z" for a pinhole K, pinhole and OpenCV cameras, else "distance"."""
+    return "z" if layout.camera is None else layout.camera.default_depth_kind
+
+
+def _pinhole_ray_norm(K: np.ndarray, size: tuple[int, int], device) -> torch.Tensor:
+    """||K^-1 (x, y, 1)|| of every pixel, (H, W) float64: distance = z * this along a pinhole's rays."""
+    return pixel_rays(K, pixel_grid(size, dtype=torch.float64, device=device)).norm(dim=-1)
+
+
+def as_depth_kind(merged: MergedDepth, layout: PatchLayout, kind: DepthKind) -> MergedDepth:
+    """``merged`` (of ``layout.depth_kind``) as depth of ``kind``, valid only where the source camera sees.
+
+    Homography layouts of a non-pinhole source (``crop``, ``full``) saw it as the pinhole ``layout.K``: their
+    distance is z ||K^-1 p|| along that pinhole's rays, as the model believed; z is then taken along the
+    camera's true rays.
+    """
+    from .merge import MergedDepth
+    from .ray_maps import source_rays, source_valid
+
+    camera = layout.camera
+    if kind not in DEPTH_KINDS:
+        raise ValueError(f"depth_kind must be 'z' or 'distance', got {kind!r}")
+    device = merged.depth.device
+    if layout.depth_kind == "z" and kind == "z" and (camera is None or camera.is_pinhole):
+        if camera is None or camera.mask is None:
+            return merged
+        factor = None
+    elif layout.depth_kind == "z" and (camera is None or camera.is_pinhole):
+        factor = _pinhole_ray_norm(layout.K, layout.image_size, device)
+    else:
+        factor = torch.ones(layout.image_size, dtype=torch.float64, device=device)
+        if layout.depth_kind == "z":
+            factor = _pinhole_ray_norm(layout.K, layout.image_size, device)
+        if kind == "z":
+            rz = source_rays(layout, device)[0][..., 2]
+            factor = torch.where(rz > 0, factor * rz, torch.zeros_like(rz))
+    valid = merged.valid
+    if camera is not None:
+        valid = valid & torch.as_tensor(source_valid(layout), device=device)
+    if factor is None:
+        return MergedDepth(torch.where(valid, merged.depth, 0.0), valid, merged.coverage * valid, merged.spread * valid)
+    valid = valid & (factor > 0)
+    f = factor.to(merged.depth.dtype)
+    return MergedDepth(torch.where(valid, merged.depth * f, 0.0), valid, torch.where(valid, merged.coverage, 0),
+                       torch.where(valid, merged.spread * f, 0.0))
+
+
+def point_map(depth: torch.Tensor, valid: torch.Tensor, camera: Camera, kind: DepthKind) -> torch.Tensor:
+    """3D points (H, W, 3) float32 in the source frame of a depth map of ``kind``, 0 where not valid."""
+    rays, ok = camera.pixel_rays(dtype=torch.float64)
+    d = depth.double()
+    if kind == "z":
+        rz = rays[..., 2]
+        ok = ok & (rz > 0)
+        d = d / torch.where(ok, rz, torch.ones_like(rz))
+    ok = ok & valid.bool()
+    return torch.where(ok[..., None], rays * d[..., None], 0.0).float()
+
+
+def camera_cache_key(camera: Camera) -> tuple[Hashable, tuple[np.ndarray, ...]]:
+    """(exact part, float arrays) of a camera for ``ToleranceCache``: the model, size, parameter names and a
+    hash of the mask are exact; focal lengths and principal point are one array, the other parameters (xi,
+    distortion, max_angle, a window) another, so each is compared relative to its own scale."""
+    d = camera.to_dict()
+    mask = camera.mask
+    digest = None if mask is None else hashlib.blake2b(np.packbits(np.asarray(mask, bool)).tobytes() +
+                                                       str(np.shape(mask)).encode(), digest_size=16).hexdigest()
+    numeric = {k: float(v) for k, v in d.items() if k not in ("model", "width", "height") and
+               isinstance(v, (int, float)) and not isinstance(v, bool)}
+    intrinsics = [k for k in _INTRINSICS if k in numeric]
+    others = sorted(k for k in numeric if k not in intrinsics)
+    exact = (d["model"], camera.width, camera.height, tuple(intrinsics), tuple(others), digest)
+    return exact, (np.array([numeric[k] for k in intrinsics]), np.array([numeric[k] for k in others]))
