@@ -1,10 +1,13 @@
 """Evaluation data sets: each item is ``{"image": (H, W, 3) uint8 RGB, "depth": (H, W) float32 metres
-(0 = invalid), "K": (3, 3) float64, "name": str}``.
+(0 = invalid), "K": (3, 3) float64, "name": str}``; ``ManifestDataset`` items also carry ``"camera"`` (a
+``patchwrap.cameras`` camera, any model) and ``"depth_kind"`` ("z" or "distance"), and have ``"K"`` only for
+pinhole entries.
 
 Formats (DESIGN.md): KITTI annotated depth PNG uint16 / 256; NYU (BTS layout) PNG / 1000; Cityscapes
 depth = baseline fx / d with d = (p - 1) / 256 for p > 1; ``manifest.json`` lists image, depth,
-depth_scale and K per sample. A missing or unreadable file raises an error naming the path; a KITTI
-image without annotated depth is skipped and counted (``skipped``), never scored as zeros. ``names()`` lists
+depth_scale and K or a camera block per sample (``patchwrap.manifest``). A missing or unreadable file raises
+an error naming the path; a KITTI image without annotated depth is skipped and counted (``skipped``), never
+scored as zeros. ``names()`` lists
 the items' names without reading them and ``fingerprint()`` what identifies the set (evaluate's ``run.json``).
 """
 
@@ -92,42 +95,80 @@ class _Dataset:
 
 
 class ManifestDataset(_Dataset):
-    """A folder with ``manifest.json``: a list of ``{"image", "depth", "depth_scale", "K"}`` (paths relative
-    to the folder): the generic way to bring any data."""
+    """A folder with ``manifest.json`` (``patchwrap.manifest``): a list of ``{"image", "depth", "depth_scale",
+    "K" | "camera", "depth_kind", "valid_mask"}`` (paths relative to the folder): the generic way to bring any data.
+
+    Items: ``{"image", "depth", "camera", "depth_kind", "name"}`` and, for pinhole entries, ``"K"`` (3, 3) as
+    before. ``camera`` is the entry's ``patchwrap.cameras`` camera (a ``Pinhole`` for a K), its ``valid_mask``
+    PNG applied (``Camera.with_mask``); ``depth_kind`` what ``depth`` holds, "z" (default) or "distance" (along
+    each pixel's ray). Ground truth where the camera sees nothing (outside the image circle, on a masked ego
+    car) is set to 0 (invalid), so it is never scored. Entries sharing a camera block, mask and image size share
+    one camera object: its per-pixel rays are computed once. A bad manifest raises ``ManifestError`` (a
+    ValueError) naming the entry and key.
+    """
 
     def __init__(self, path: PathLike) -> None:
+        from patchwrap.manifest import read_manifest
+
         p = Path(path)
         manifest = p / "manifest.json" if p.is_dir() else p
         manifest = _existing(manifest, "manifest")
-        try:
-            entries = json.loads(manifest.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"cannot parse {manifest}: {exc}") from None
-        if not isinstance(entries, list):
-            raise ValueError(f"{manifest} must hold a list of samples")
-        self.root = manifest.parent
+        parsed, self.root = read_manifest(manifest)
+        self.entries = list(parsed)
         self.samples = []
-        for i, e in enumerate(entries):
-            missing = [k for k in ("image", "depth", "depth_scale", "K") if k not in e]
+        for i, e in enumerate(self.entries):
+            missing = [k for k in ("depth", "depth_scale") if getattr(e, k) is None]
             if missing:
-                raise ValueError(f"{manifest}: sample {i} lacks {', '.join(missing)}")
-            self.samples.append(e)
+                raise ValueError(f"{manifest}: sample {i} ({e.image}) lacks {', '.join(missing)}")
+            self.samples.append(e.model_dump(by_alias=True, exclude_none=True))
         self.skipped = []
         self.manifest = manifest
         self._manifest_sha256 = hashlib.sha256(manifest.read_bytes()).hexdigest()
+        self._cameras: dict[tuple, Any] = {}
 
     def _name(self, sample: dict[str, Any]) -> str:
         return Path(sample["image"]).stem
 
     def fingerprint(self) -> dict[str, Any]:
-        # the manifest also holds each sample's K and depth scale: its hash tells an edited one
-        return {**super().fingerprint(), "manifest_sha256": self._manifest_sha256}
+        # the manifest holds each sample's camera and depth scale: its hash tells an edited one; the cameras, depth
+        # kinds and mask files are listed as well (a mask PNG edited in place changes its hash)
+        cameras: dict[str, dict[str, Any]] = {}
+        for e in self.entries:
+            block = {"model": "pinhole", "K": e.K.tolist()} if e.camera is None else dict(e.camera)
+            desc = {"camera": block, "depth_kind": e.kind_of_depth}
+            if e.valid_mask is not None:
+                mask = self.root / e.valid_mask
+                desc["valid_mask"] = e.valid_mask
+                desc["valid_mask_sha256"] = hashlib.sha256(mask.read_bytes()).hexdigest() if mask.is_file() else None
+            key = json.dumps(desc, sort_keys=True)
+            cameras.setdefault(key, {**desc, "count": 0})["count"] += 1
+        return {**super().fingerprint(), "manifest_sha256": self._manifest_sha256, "cameras": list(cameras.values())}
+
+    def camera(self, i: int, image_size: Optional[tuple[int, int]] = None) -> Any:
+        """The camera of item ``i`` (``ManifestEntry.source_camera``), shared by entries of the same camera."""
+        e = self.entries[i]
+        block = e.K.tolist() if e.camera is None else e.camera
+        key = (json.dumps(block, sort_keys=True), e.valid_mask, e.camera_size or image_size)
+        if key not in self._cameras:
+            self._cameras[key] = e.source_camera(self.root, image_size, where=f"{self.manifest}: sample {i}")
+        return self._cameras[key]
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        e = self.samples[i]
-        return {"image": read_rgb(self.root / e["image"]),
-                "depth": read_depth_png(self.root / e["depth"], float(e["depth_scale"])),
-                "K": Intrinsics.from_matrix(np.asarray(e["K"])).numpy(), "name": self._name(e)}
+        e = self.entries[i]
+        image = read_rgb(self.root / e.image)
+        depth = read_depth_png(self.root / e.depth, float(e.depth_scale))
+        size = image.shape[:2]
+        if depth.shape != size:
+            raise ValueError(f"{self.manifest}: sample {i}: depth {e.depth} is {depth.shape[1]}x{depth.shape[0]}, "
+                             f"image {e.image} is {size[1]}x{size[0]}")
+        camera = self.camera(i, size)
+        if camera.mask is not None or not camera.is_pinhole:
+            depth = np.where(camera.valid_mask(), depth, np.float32(0.0))
+        item: dict[str, Any] = {"image": image, "depth": depth}
+        if e.is_pinhole:
+            item["K"] = Intrinsics.from_matrix(e.pinhole_K()).numpy()
+        item.update({"camera": camera, "depth_kind": e.kind_of_depth, "name": self._name(self.samples[i])})
+        return item
 
 
 class KITTIEigen(_Dataset):

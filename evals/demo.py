@@ -1,5 +1,10 @@
 """``patchwrap demo``: the bundled street-world Warp model on an unseen world frame, Full vs Crop vs Warp.
 
+With ``camera="fisheye"`` (the 190-degree Kannala-Brandt preset) or ``"panorama"`` (a full sphere), the same
+model, trained on pinhole warp patches only, sees a camera it never saw: warp (patches over the field of view)
+against full (the raw image as the pinhole of its on-axis resolution, what users do today) and undistort (one
+rectified 120-degree view), scored on each method's own pixels, on the common ones and by off-axis angle.
+
 The bundled model (``evals/demo_model/``) is the reproduction's Warp run on the wide preset (120 degrees
 horizontal), stored in float16; ``RECIPE.md`` beside it says how it was made. The demo renders a held-out
 world frame with exact depth, predicts it with the three methods through ``PatchWrapper`` and scores them
@@ -20,10 +25,16 @@ from patchwrap.adapters.baseline import BaselineAdapter
 
 from .street_net import DEMO_MODEL, small_net
 
-__all__ = ["DEMO_MODEL", "DEMO_PRESET", "DEMO_PATCH_SIZE", "load_demo_model", "run_demo"]
+__all__ = ["DEMO_MODEL", "DEMO_PRESET", "DEMO_PATCH_SIZE", "DEMO_CAMERAS", "load_demo_model", "run_demo"]
 
 DEMO_PRESET = "wide"
 DEMO_PATCH_SIZE = (256, 384)
+#: ``run_demo(camera=...)``: the world preset and the methods compared for each demo camera.
+DEMO_CAMERAS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "pinhole": (DEMO_PRESET, ("full", "crop", "warp")),
+    "fisheye": ("fisheye190", ("full", "undistort", "warp")),
+    "panorama": ("panorama", ("full", "undistort", "warp")),
+}
 
 
 def load_demo_model(path: Optional[Path] = None) -> BaselineAdapter:
@@ -37,25 +48,25 @@ def load_demo_model(path: Optional[Path] = None) -> BaselineAdapter:
 
 
 def run_demo(out: Path, *, seed_index: int = 0, model: Optional[Path] = None, threads: Optional[int] = None,
-             progress: bool = False) -> dict[str, Any]:
-    """Render held-out frame ``TEST_SEEDS[seed_index]`` of the demo preset, score full / crop / warp, write the
-    report and figure to ``out``; returns the evaluation summary (with ``seconds``)."""
+             progress: bool = False, camera: str = "pinhole") -> dict[str, Any]:
+    """Render held-out frame ``TEST_SEEDS[seed_index]`` through the demo ``camera`` (``DEMO_CAMERAS``), score its
+    methods, write the report and figure to ``out``; returns the evaluation summary (with ``seconds``)."""
     from patchwrap import PatchWrapper
 
     from .evaluate import evaluate
     from .world import TEST_SEEDS, render_frame
 
+    if camera not in DEMO_CAMERAS:
+        raise ValueError(f"camera must be one of {', '.join(DEMO_CAMERAS)}, got {camera!r}")
     if threads is not None:
         torch.set_num_threads(threads)
     t0 = time.perf_counter()
     model_path = DEMO_MODEL if model is None else Path(model)
     adapter = load_demo_model(model_path)
-    item = render_frame(TEST_SEEDS[seed_index], DEMO_PRESET)
-    wrappers = {
-        "full": PatchWrapper(adapter, method="full"),
-        "crop": PatchWrapper(adapter, method="crop", patch_size=DEMO_PATCH_SIZE),
-        "warp": PatchWrapper(adapter, method="warp", patch_size=DEMO_PATCH_SIZE),
-    }
+    preset, methods = DEMO_CAMERAS[camera]
+    item = render_frame(TEST_SEEDS[seed_index], preset)
+    wrappers = {m: PatchWrapper(adapter, method=m, **({} if m in ("full", "undistort") else
+                                                      {"patch_size": DEMO_PATCH_SIZE})) for m in methods}
     out = Path(out)
     log = out / "per_image.jsonl"
     if log.exists():

@@ -1,7 +1,15 @@
-"""Full vs Crop vs Warp: run several PatchWrapper configurations of one model over a data set and score them.
+"""Full vs Crop vs Warp (vs Undistort): run several PatchWrapper configurations of one model over a data set and
+score them.
 
 Each method is scored on the common pixels every configuration predicts (the paper's protocol) and on
 its own valid pixels, over the whole image and per third (left, centre, right: the paper's table 2).
+Items of any camera (``"camera"``: a ``patchwrap.cameras`` camera, e.g. from ``ManifestDataset``; ``"K"`` alone
+is a pinhole) are predicted through that camera; each prediction is compared like with like, turned into
+the ground truth's ``"depth_kind"`` ("z" or "distance", ``metrics.to_depth_kind``: z is undefined past 90
+degrees off axis and not scored there). For a non-pinhole camera the regions are the off-axis angle bins
+(0-30-60-90-100 degrees: ``metrics.angle_bins``) instead of the thirds, and since methods cover very
+different parts of a wide field of view (``undistort`` sees only its central cone) the report gives each
+method's scored pixels and their share of the ground truth beside its errors.
 Per-image results are appended to ``per_image.jsonl`` as they are computed, so an interrupted run
 continues where it stopped; the report (``report.md``, ``summary.json``, ``per_image.csv``) is made from
 that file. ``run.json`` beside it holds the run's fingerprint (``run_fingerprint``: methods, each wrapper's
@@ -30,11 +38,13 @@ from patchwrap.validation import check_image
 from patchwrap.wrapper import PatchWrapper
 
 from .figures import eval_figure, figure_filename
-from .metrics import METRIC_KEYS, aggregate, depth_metrics, region_masks
+from .metrics import METRIC_KEYS, aggregate, angle_bins, depth_metrics, region_masks, scored_pixels, to_depth_kind
 
 __all__ = ["evaluate", "render_report", "describe_run", "run_fingerprint", "RunMismatchError", "REGIONS", "LOG_FILE", "RUN_FILE"]
 
 REGIONS = ("all", "left", "centre", "right")
+#: the regions of a pinhole image (``REGIONS`` after "all"); other cameras have ``metrics.angle_bins`` instead
+THIRDS = REGIONS[1:]
 TABLE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "d1", "d2", "d3")
 LOG_FILE = "per_image.jsonl"
 RUN_FILE = "run.json"
@@ -71,7 +81,18 @@ def _dataset_fingerprint(dataset: Any) -> dict[str, Any]:
         return dict(own())
     if isinstance(dataset, (list, tuple)) and all(isinstance(item, Mapping) for item in dataset):
         names = [str(item["name"]) for item in dataset]  # in memory already: names cost nothing
-        return {"count": len(names), "names": names}
+        out: dict[str, Any] = {"count": len(names), "names": names}
+        cameras = {}
+        for item in dataset:  # items that carry a camera: which cameras and depth kinds (cheap: no pixels)
+            cam = item.get("camera")
+            if cam is not None:
+                d = cam.to_dict() if hasattr(cam, "to_dict") else dict(cam)
+                d["mask"] = getattr(cam, "mask", None) is not None
+                d["depth_kind"] = item.get("depth_kind")
+                cameras[json.dumps(d, sort_keys=True, default=str)] = d
+        if cameras:
+            out["cameras"] = list(cameras.values())
+        return out
     # anything else would have to load every item to name it: its class and size
     return {"type": _qualname(dataset), "count": len(dataset) if hasattr(dataset, "__len__") else None}
 
@@ -148,9 +169,49 @@ def _check_resume(out: Path, fingerprint: dict[str, Any], done: Mapping[str, Any
                                f"(what changed since {RUN_FILE}: {listed}); {advice}")
 
 
-def _score(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, **opts: Any) -> dict[str, dict[str, float]]:
-    regions = {"all": None, **region_masks(gt.shape)}
+def _score(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, regions: Optional[Mapping[str, Any]] = None,
+           **opts: Any) -> dict[str, dict[str, float]]:
+    if regions is None:
+        regions = {"all": None, **region_masks(gt.shape)}
     return {name: depth_metrics(pred, gt, mask, region=r, **opts) for name, r in regions.items()}
+
+
+class _Scored:
+    """A prediction as scored: depth of the ground truth's kind, its valid mask, and the layout it came from."""
+
+    def __init__(self, depth: np.ndarray, valid: np.ndarray, layout: Any, depth_kind: str) -> None:
+        self.depth, self.valid, self.layout, self.depth_kind = depth, valid, layout, depth_kind
+
+
+def _item_camera(item: Mapping[str, Any], shape: tuple[int, int]) -> Any:
+    """The item's ``patchwrap.cameras`` camera (``"camera"``), or None for an item with a K only."""
+    cam = item.get("camera")
+    if cam is None:
+        return None
+    from patchwrap.cameras import as_camera
+
+    return as_camera(cam, shape, f"item {item.get('name')!r}: camera")
+
+
+def _camera_argument(item: Mapping[str, Any], camera: Any) -> Any:
+    """What ``predict`` gets: the item's K where it is a plain pinhole (so pinhole evaluations run exactly as
+    they always did), else its camera (distorted, wide, masked)."""
+    if "K" in item and (camera is None or (camera.is_pinhole and camera.mask is None)):
+        return item["K"]
+    return camera
+
+
+def _like_with_like(pred: Any, gt_kind: str, camera: Any, K: Any, shape: tuple[int, int]) -> _Scored:
+    """``pred`` (a DepthPrediction) as depth of the ground truth's kind (``metrics.to_depth_kind``)."""
+    depth, valid = np.asarray(pred.depth, np.float32), np.asarray(pred.valid, bool)
+    kind = getattr(pred, "depth_kind", "z") or "z"
+    if kind != gt_kind:
+        if camera is None:
+            from patchwrap.cameras import Pinhole
+
+            camera = Pinhole.from_matrix(K, shape)
+        depth, valid = to_depth_kind(depth, valid, camera, kind, gt_kind)
+    return _Scored(depth, valid, pred.layout, gt_kind)
 
 
 def _done(path: Path) -> dict[str, dict]:
@@ -222,24 +283,35 @@ def evaluate(
             if name in done:
                 continue
             gt = np.asarray(item["depth"], np.float32)
+            camera = _item_camera(item, gt.shape)
+            wide = camera is not None and not camera.is_pinhole
+            gt_kind = item.get("depth_kind") or (camera.default_depth_kind if camera is not None else "z")
+            given = _camera_argument(item, camera)
             preds, seconds = {}, {}
             for method, wrapper in wrappers.items():
                 s = time.perf_counter()
-                preds[method] = wrapper.predict(item["image"], item["K"])
+                preds[method] = wrapper.predict(item["image"], given)
                 seconds[method] = time.perf_counter() - s
-            common = np.logical_and.reduce([np.asarray(p.valid) for p in preds.values()])
+            scored = {m: _like_with_like(p, gt_kind, camera, item.get("K"), gt.shape) for m, p in preds.items()}
+            common = np.logical_and.reduce([p.valid for p in scored.values()])
+            regions = {"all": None, **(angle_bins(camera) if wide else region_masks(gt.shape))}
+            sees = camera.valid_mask() if camera is not None and (wide or camera.mask is not None) else None
+            truth = scored_pixels(np.ones_like(gt), gt, np.ones(gt.shape, bool) if sees is None else sees, **opts)
             row = {"name": name, "common": {}, "own": {}, "seconds": seconds,
-                   "layout": {m: p.layout.describe() for m, p in preds.items()}}
-            for method, p in preds.items():
-                depth = np.asarray(p.depth)
-                row["common"][method] = _score(depth, gt, common, **opts)
-                row["own"][method] = _score(depth, gt, np.asarray(p.valid), **opts)
+                   "layout": {m: p.layout.describe() for m, p in preds.items()},
+                   "camera": "pinhole" if camera is None else camera.model, "depth_kind": gt_kind,
+                   "pixels": {"ground_truth": int(truth.sum()),
+                              "image": int(gt.size if sees is None else sees.sum()),
+                              "predicted": {m: int(p.valid.sum()) for m, p in scored.items()}}}
+            for method, p in scored.items():
+                row["common"][method] = _score(p.depth, gt, common, regions, **opts)
+                row["own"][method] = _score(p.depth, gt, p.valid, regions, **opts)
             log.write(json.dumps(row) + "\n")
             log.flush()
             os.fsync(log.fileno())
             done[name] = row
             if i < figures:
-                _figure(out / figure_filename(i, name), item, preds, gt, opts)
+                _figure(out / figure_filename(i, name), item, scored, gt, opts, camera)
     summary = render_report(list(done.values()), out, list(wrappers), run=fingerprint)
     summary["seconds"] = time.perf_counter() - t0
     return summary
@@ -312,13 +384,55 @@ def describe_run(run: Optional[Mapping[str, Any]], methods: Sequence[str], date:
     return out
 
 
+def _regions(rows: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> list[str]:
+    """Every region the rows score, in order: "all", the thirds, then the angle bins (by their lower edge)."""
+    seen: list[str] = []
+    for r in rows:
+        for m in methods:
+            for reg in r["own"].get(m, {}):
+                if reg not in seen:
+                    seen.append(reg)
+    angles = sorted((reg for reg in seen if reg.endswith(" deg")), key=lambda n: float(n.split("-")[0]))
+    return [reg for reg in REGIONS if reg in seen] + [reg for reg in seen if reg not in REGIONS and
+                                                      reg not in angles] + angles
+
+
+def _coverage(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], methods: Sequence[str]
+              ) -> dict[str, dict[str, Any]]:
+    """Per method: the pixels it scores (own), the ground-truth pixels there are, the share it scores, and the
+    share of the image's valid pixels it predicts (rows of earlier versions without pixel counts: None)."""
+    counted = [r for r in rows if isinstance(r.get("pixels"), Mapping)]
+    truth = sum(r["pixels"]["ground_truth"] for r in counted)
+    image = sum(r["pixels"]["image"] for r in counted)
+    out = {}
+    for m in methods:
+        scored = summary["own"][m]["all"]["pixels"]
+        predicted = sum(r["pixels"]["predicted"].get(m, 0) for r in counted)
+        out[m] = {"scored_pixels": scored, "ground_truth_pixels": truth if counted else None,
+                  "share_of_ground_truth": scored / truth if counted and truth else None,
+                  "predicted_share_of_image": predicted / image if counted and image else None}
+    return out
+
+
+def _share(v: Optional[float]) -> str:
+    return "?" if v is None else f"{100 * v:.1f}%"
+
+
+def _cell(a: Mapping[str, Any], pixels: bool = False) -> str:
+    if not a.get("pixels"):
+        return "-"
+    return f"{a['abs_rel']:.4f} / {a['d1']:.4f}" + (f" ({a['pixels']})" if pixels else "")
+
+
 def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequence[str], *,
                   run: Optional[Mapping[str, Any]] = None, date: Optional[str] = None) -> dict[str, Any]:
     """Write ``report.md``, ``summary.json`` and ``per_image.csv`` from per-image rows; returns the summary.
 
     ``run`` (the run fingerprint, ``run_fingerprint``; by default ``out``'s ``run.json`` if there is one) names
     what was evaluated: the report's header and summary's ``"run"`` (``describe_run``), dated ``date`` (default:
-    now, UTC)."""
+    now, UTC). ``summary["coverage"]`` gives per method the pixels it scores and their share of the ground
+    truth; regions are the thirds of pinhole images and the off-axis angle bins of other cameras (a region
+    is averaged over the images that have it)."""
     if run is None and (out / RUN_FILE).is_file():
         try:
             run = json.loads((out / RUN_FILE).read_text())
@@ -326,28 +440,55 @@ def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequenc
             run = None
     header = describe_run(run, methods, date)
     rows = sorted(rows, key=lambda r: r["name"])
+    regions = _regions(rows, methods)
     summary: dict[str, Any] = {"images": len(rows), "methods": list(methods), "run": header, "common": {}, "own": {}}
     for pixels in ("common", "own"):
         for m in methods:
-            summary[pixels][m] = {reg: aggregate([r[pixels][m][reg] for r in rows]) for reg in REGIONS}
+            summary[pixels][m] = {reg: aggregate([r[pixels][m][reg] for r in rows if reg in r[pixels][m]])
+                                  for reg in regions}
+    summary["coverage"] = _coverage(rows, summary, methods)
+    kinds = sorted({str(r.get("depth_kind", "z")) for r in rows})
+    cameras = sorted({str(r.get("camera", "pinhole")) for r in rows})
+    summary["depth_kinds"], summary["cameras"] = kinds, cameras
     write_json(out / "summary.json", summary)
     lines = [f"# Evaluation on {len(rows)} image{'s' if len(rows) != 1 else ''}", "",
-             *(f"- {k}: {v}" for k, v in header.items()), "",
-             "Common pixels (every method predicts them), whole image:", "",
-             "| method | " + " | ".join(TABLE_KEYS) + " | pixels |", "|---" * (len(TABLE_KEYS) + 2) + "|"]
+             *(f"- {k}: {v}" for k, v in header.items())]
+    if cameras != ["pinhole"] or kinds != ["z"]:
+        lines.append(f"- Cameras: {', '.join(cameras)}; ground truth: {', '.join(kinds)} (" +
+                     "; ".join({"z": "z = z-depth", "distance": "distance = along each pixel's ray"}.get(k, k)
+                               for k in kinds)
+                     + "), every prediction converted to it")
+    lines += ["", "Common pixels (every method predicts them), whole image:", "",
+              "| method | " + " | ".join(TABLE_KEYS) + " | pixels |", "|---" * (len(TABLE_KEYS) + 2) + "|"]
     for m in methods:
         a = summary["common"][m]["all"]
         lines.append(f"| {m} | " + " | ".join(f"{a[k]:.4f}" for k in TABLE_KEYS) + f" | {a['pixels']} |")
-    lines += ["", "By image thirds, common pixels (abs_rel / d1):", "",
-              "| method | left | centre | right |", "|---|---|---|---|"]
+    thirds = [reg for reg in THIRDS if reg in regions]
+    if thirds:
+        lines += ["", "By image thirds, common pixels (abs_rel / d1):", "",
+                  "| method | " + " | ".join(thirds) + " |", "|---" * (len(thirds) + 1) + "|"]
+        for m in methods:
+            c = summary["common"][m]
+            lines.append(f"| {m} | " + " | ".join(f"{c[r]['abs_rel']:.4f} / {c[r]['d1']:.4f}" for r in thirds) + " |")
+    angles = [reg for reg in regions if reg.endswith(" deg")]
+    if angles:
+        lines += ["", "By off-axis angle (degrees from the optical axis; non-pinhole cameras), abs_rel / d1 "
+                  "(pixels scored); - = no pixel:", ""]
+        for pixels, what in (("common", "common pixels"), ("own", "each method on its own pixels")):
+            lines += [f"| method, {what} | " + " | ".join(angles) + " |", "|---" * (len(angles) + 1) + "|"]
+            for m in methods:
+                c = summary[pixels][m]
+                lines.append(f"| {m} | " + " | ".join(_cell(c[r], pixels=True) for r in angles) + " |")
+            lines.append("")
+        lines.pop()
+    lines += ["", "Each method on its own valid pixels, whole image (pixels: scored; share of ground truth: of "
+              "the pixels with ground truth in range; predicted: share of the image's valid pixels with a "
+              "prediction):", "",
+              "| method | abs_rel | rmse | d1 | pixels | share of ground truth | predicted |", "|---" * 7 + "|"]
     for m in methods:
-        c = summary["common"][m]
-        lines.append(f"| {m} | " + " | ".join(f"{c[r]['abs_rel']:.4f} / {c[r]['d1']:.4f}" for r in REGIONS[1:]) + " |")
-    lines += ["", "Each method on its own valid pixels, whole image:", "",
-              "| method | abs_rel | rmse | d1 | pixels |", "|---|---|---|---|---|"]
-    for m in methods:
-        a = summary["own"][m]["all"]
-        lines.append(f"| {m} | {a['abs_rel']:.4f} | {a['rmse']:.4f} | {a['d1']:.4f} | {a['pixels']} |")
+        a, cov = summary["own"][m]["all"], summary["coverage"][m]
+        lines.append(f"| {m} | {a['abs_rel']:.4f} | {a['rmse']:.4f} | {a['d1']:.4f} | {a['pixels']} | "
+                     f"{_share(cov['share_of_ground_truth'])} | {_share(cov['predicted_share_of_image'])} |")
     text = "\n".join(lines) + "\n"
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(text))
     buf = io.StringIO()
@@ -364,8 +505,11 @@ def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequenc
 
 
 def _figure(path: Path, item: Mapping[str, Any], preds: Mapping[str, Any], gt: np.ndarray,
-            opts: Mapping[str, Any]) -> None:
-    """The qualitative figure of one image (``patchwrap.evals.figures.eval_figure``)."""
+            opts: Mapping[str, Any], camera: Any = None) -> None:
+    """The qualitative figure of one image (``patchwrap.evals.figures.eval_figure``); ``preds`` as scored (the
+    ground truth's depth kind)."""
     batch, _, _ = check_image(item["image"], "image")
     rgb = (batch[0].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
-    write_image(path, eval_figure(rgb, gt, preds, name=str(item["name"]), **opts).image)
+    kind = next((p.depth_kind for p in preds.values()), "z")
+    write_image(path, eval_figure(rgb, gt, preds, name=str(item["name"]), camera=camera, depth_kind=kind,
+                                  **opts).image)

@@ -4,22 +4,35 @@ Per image, over the pixels where the ground truth is in (min_depth, max_depth) A
 valid AND inside the crop; valid predictions are clamped to [min_depth, max_depth]. Datasets are
 scored by averaging per-image values (the convention of the standard evaluation code) or, on
 request, by pooling pixels.
+
+Any camera (DESIGN.md "Any camera"): metrics compare like with like. ``to_depth_kind`` turns a prediction
+of one kind ("z" or "distance") into the ground truth's kind along the camera's unit rays rhat
+(z = distance * rhat_z; z is undefined where rhat_z <= 0, those pixels become invalid: not scored).
+``angle_bins`` are the regions of off-axis angle (0-30-60-90-100 degrees and beyond), the fisheye
+version of the paper's image thirds (``region_masks``, kept for pinhole images).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
-from typing import Literal, Optional, Union
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, Literal, Optional, Union
 
 import numpy as np
 import torch
 
-__all__ = ["METRIC_KEYS", "depth_metrics", "aggregate", "crop_mask", "region_masks", "scored_pixels", "Crop"]
+__all__ = ["METRIC_KEYS", "depth_metrics", "aggregate", "crop_mask", "region_masks", "scored_pixels", "Crop",
+           "DEPTH_KINDS", "ANGLE_EDGES_DEG", "to_depth_kind", "angle_bins", "angle_bin_names"]
 
 METRIC_KEYS = ("d1", "d2", "d3", "abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "log10")
 Crop = Optional[Literal["garg", "eigen", "nyu_eigen", "kb"]]
 
 ArrayLike = Union[np.ndarray, torch.Tensor]
+
+DEPTH_KINDS = ("z", "distance")
+#: edges (degrees off the optical axis) of the ``angle_bins``: DESIGN.md's 0-30-60-90-100, then the rest of the
+#: sphere (a panorama, a fisheye wider than 200 degrees)
+ANGLE_EDGES_DEG = (0.0, 30.0, 60.0, 90.0, 100.0, 180.0)
 
 
 def _numpy(x: ArrayLike, name: str) -> np.ndarray:
@@ -137,4 +150,59 @@ def aggregate(per_image: Iterable[Mapping[str, float]], *, pooled: Optional[Iter
     out = {k: float(np.mean([r[k] for r in rows])) for k in METRIC_KEYS}
     out["images"] = len(rows)
     out["pixels"] = int(sum(r.get("pixels", 0) for r in rows))
+    return out
+
+
+def to_depth_kind(depth: ArrayLike, valid: Optional[ArrayLike], camera: Any, kind: str, to: str
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``depth`` (H, W) of ``kind`` as depth of kind ``to`` along ``camera``'s rays, and its valid mask.
+
+    Convention: rhat the unit ray of each pixel centre (``camera``: a ``patchwrap.cameras`` camera of the
+    image's size); z = distance * rhat_z, distance = z / rhat_z. Where rhat_z <= 0 (at or past 90 degrees
+    off axis) z is undefined and, like every pixel the camera does not see, becomes invalid (depth 0), so it
+    is not scored. ``valid`` (default: depth > 0 and finite) is kept otherwise. The same kind: ``depth``
+    unchanged (float32), valid as given.
+    """
+    for name, k in (("kind", kind), ("to", to)):
+        if k not in DEPTH_KINDS:
+            raise ValueError(f"{name} must be 'z' or 'distance', got {k!r}")
+    d = _numpy(depth, "depth").astype(np.float32)
+    v = (np.isfinite(d) & (d > 0)) if valid is None else _numpy(valid, "valid").astype(bool)
+    if kind == to:
+        return d, v
+    if tuple(camera.image_size) != d.shape:
+        raise ValueError(f"depth {d.shape} and camera (H, W) = {tuple(camera.image_size)} must have the same size")
+    safe = np.where(v & np.isfinite(d), d, 0.0)
+    out = camera.depth_from_distance(safe) if to == "z" else camera.distance_from_depth(safe)
+    out = np.asarray(out, np.float32)
+    ok = v & (out > 0) & np.isfinite(out)
+    return np.where(ok, out, np.float32(0.0)), ok
+
+
+def _bin_name(a: float, b: float) -> str:
+    return f"{a:g}-{b:g} deg"
+
+
+def angle_bin_names(max_angle: float, edges: Sequence[float] = ANGLE_EDGES_DEG) -> list[str]:
+    """Names of the bins ("0-30 deg", ...) a camera whose image circle reaches ``max_angle`` (radians) has."""
+    top = math.degrees(max_angle)
+    return [_bin_name(a, b) for a, b in zip(edges[:-1], edges[1:]) if a < top - 1e-9]
+
+
+def angle_bins(camera: Any, edges: Sequence[float] = ANGLE_EDGES_DEG) -> dict[str, np.ndarray]:
+    """Boolean (H, W) masks of the camera's valid pixels by off-axis angle: "0-30 deg", "30-60 deg", ... (bins
+    [a, b) in degrees, the last one closed), only the bins the camera's ``max_angle`` reaches. ``camera``: a
+    ``patchwrap.cameras`` camera, or an (H, W) array of off-axis angles in radians (NaN = not seen)."""
+    if isinstance(camera, np.ndarray):
+        angle, top = camera, float(np.nanmax(camera)) if np.isfinite(camera).any() else 0.0
+    else:
+        angle, top = camera.off_axis_angle(), float(camera.max_angle)
+    deg = np.degrees(np.where(np.isfinite(angle), angle, -1.0))
+    seen = np.isfinite(angle)
+    out = {}
+    names = angle_bin_names(top, edges)
+    for i, name in enumerate(names):
+        a, b = edges[i], edges[i + 1]
+        last = i == len(names) - 1
+        out[name] = seen & (deg >= a) & ((deg <= b + 1e-9) if last else (deg < b))
     return out

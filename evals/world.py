@@ -1,4 +1,5 @@
-"""A procedural street world with exact metric depth, rendered by vectorised ray casting for any pinhole K.
+"""A procedural street world with exact metric depth, rendered by vectorised ray casting through a pinhole K
+or any camera of ``patchwrap.cameras`` (fisheye, MEI, panorama).
 
 A street (``make_street``) is a list of primitives: axis-aligned rectangles (road, sidewalks, kerb faces,
 the ground beyond), axis-aligned boxes (buildings, car bodies and cabins, the building closing the
@@ -10,27 +11,37 @@ writes them as a ``manifest.json`` folder.
 
 Convention: world axes are camera-like: x right (across the street), y down, z forward along the street.
 The road is the plane y = 0 between x = -half_width and x = +half_width; things above it have y < 0. The
-camera sits at (pose.x, -pose.height, 0); its camera-to-world rotation is R = R_x(pitch) R_z(roll),
+camera sits at C = (pose.x, -pose.height, pose.z); its camera-to-world rotation is R = R_x(pitch) R_z(roll),
 R_x(a) = [[1, 0, 0], [0, cos a, -sin a], [0, sin a, cos a]], R_z(a) = [[cos a, -sin a, 0], [sin a, cos a, 0],
 [0, 0, 1]]: a positive pitch looks up (the optical axis gains a negative y), a positive roll turns the
-camera's x axis toward +y. Pixel (column i, row j) is centred at (i, j); its ray is d = R K^-1 (i, j, 1),
-so the hit parameter t of the world point C + t d is the camera z-depth (metres). Depth 0 = sky.
+camera's x axis toward +y. Pixel (column i, row j) is centred at (i, j). Through a pinhole K its ray is
+d = R K^-1 (i, j, 1), so the hit parameter t of the world point C + t d is the camera z-depth (metres) and
+the distance is t ||K^-1 (i, j, 1)||. Through a ``Camera`` its ray is d = R r with r the camera's unit ray of
+the pixel (``Camera.pixel_rays``), so t is the distance ||X|| and the z-depth is t r_z, undefined (0) at or
+beyond 90 degrees off axis; pixels the camera does not see (outside the image circle, ``Camera.valid_mask``)
+hit nothing and are marked invalid. Depth 0 = sky (or no valid depth).
 """
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Iterable, Iterator, Sequence
+import weakref
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Union
 
+import cv2
 import numpy as np
+import torch
 
+from patchwrap.cameras import Camera, Equirectangular, Fisheye, Mei, Pinhole, camera_from_dict
 from patchwrap.io import atomic_write, write_depth_png, write_image, write_json
 
-__all__ = ["PRESETS", "MATERIALS", "preset_camera", "CameraPose", "Street", "make_street", "random_pose", "cast",
-           "render", "render_frame", "StreetWorld", "TRAIN_SEEDS", "TEST_SEEDS", "write_manifest", "camera_rotation"]
+__all__ = ["PRESETS", "MATERIALS", "preset_camera", "preset_source_camera", "preset_pose", "CameraPose", "Street",
+           "make_street", "random_pose", "cast", "render", "render_frame", "StreetWorld", "TRAIN_SEEDS", "TEST_SEEDS",
+           "write_manifest", "camera_rotation", "DEPTH_KINDS"]
 
 PathLike = Union[str, Path]
 
@@ -39,11 +50,26 @@ def _pinhole(f: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
 
 
-#: Camera presets: name -> ((H, W), K).
-PRESETS: dict[str, tuple[tuple[int, int], np.ndarray]] = {
+#: Camera presets: name -> ((H, W), K) for the pinhole presets ("kitti": KITTI's P2 camera; "wide": 120 degrees
+#: of horizontal FOV), a ``patchwrap.cameras`` Camera for the others: "fisheye190" (Kannala-Brandt, 1024 x 1024,
+#: 190 degrees: image circle of max_angle 95 degrees, radius 497.5 px, inside the image), "kitti360" (MEI with the
+#: calibration of KITTI-360's image_02, 1400 x 1400, max_angle 100 degrees, no ego mask; looking forward here)
+#: and "panorama" (full-sphere equirectangular, 1024 x 512, horizon on the middle row for a level camera).
+#: ``preset_source_camera`` gives every preset as a Camera.
+PRESETS: dict[str, Union[tuple[tuple[int, int], np.ndarray], Camera]] = {
     "kitti": ((375, 1242), np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])),
     "wide": ((375, 1242), _pinhole(621.0 / math.tan(math.radians(60.0)), 620.5, 187.0)),
+    "fisheye190": Fisheye(fx=295.0, fy=295.0, cx=512.8, cy=510.6, k1=0.02, k2=-0.005, k3=0.0, k4=0.0, width=1024,
+                          height=1024, max_angle=math.radians(95.0)),
+    # /work/shared/data/kitti360_fisheye/manifest.json (KITTI-360 image_02.yaml), without its ego-car mask
+    "kitti360": Mei(fx=1336.3220825849971, fy=1335.7883350012958, cx=716.9432351012632, cy=705.7649830822158,
+                    xi=2.213404750785489, k1=0.01679823566011368, k2=1.6548773243373522, p1=0.00042223943394772046,
+                    p2=0.00042462134260997584, width=1400, height=1400, max_angle=math.radians(100.0)),
+    "panorama": Equirectangular(width=1024, height=512),
 }
+
+#: Depth kinds of ``render``: camera z-depth or distance along the ray (DESIGN.md "Any camera").
+DEPTH_KINDS = ("z", "distance")
 
 #: Material ids of ``cast``'s "material" map (0 = sky, nothing hit).
 MATERIALS: dict[str, int] = {
@@ -62,19 +88,40 @@ _SKY_ZENITH = np.array([0.33, 0.52, 0.84])
 _TINY = 1e-15
 
 
-def preset_camera(name: str) -> tuple[tuple[int, int], np.ndarray]:
-    """((H, W), K) of a preset (a copy of K); ValueError naming the presets for an unknown name."""
+def _preset(name: str) -> Union[tuple[tuple[int, int], np.ndarray], Camera]:
     if name not in PRESETS:
         raise ValueError(f"unknown camera preset {name!r}; presets: {', '.join(sorted(PRESETS))}")
-    size, K = PRESETS[name]
+    return PRESETS[name]
+
+
+def preset_camera(name: str) -> tuple[tuple[int, int], np.ndarray]:
+    """((H, W), K) of a pinhole preset (a copy of K); ValueError naming the presets for an unknown name, and
+    for a preset that is no pinhole camera (``preset_source_camera`` gives those)."""
+    preset = _preset(name)
+    if isinstance(preset, Camera):
+        raise ValueError(f"camera preset {name!r} is a {preset.model} camera, not a pinhole K: use "
+                         f"preset_source_camera({name!r}); pinhole presets: "
+                         f"{', '.join(sorted(n for n, p in PRESETS.items() if not isinstance(p, Camera)))}")
+    size, K = preset
     return size, K.copy()
+
+
+def preset_source_camera(name: str) -> Camera:
+    """Any preset as a ``patchwrap.cameras`` Camera (``Pinhole.from_matrix(K, image_size=(H, W))`` for the pinhole
+    presets); ValueError naming the presets for an unknown name."""
+    preset = _preset(name)
+    if isinstance(preset, Camera):
+        return preset
+    size, K = preset
+    return Pinhole.from_matrix(K.copy(), image_size=size)
 
 
 @dataclass(frozen=True)
 class CameraPose:
-    """The camera in the street: height above the road (m), pitch and roll (radians), lateral offset x (m).
+    """The camera in the street: height above the road (m), pitch and roll (radians), lateral offset x (m),
+    position z along the street (m).
 
-    Convention: camera centre (x, -height, 0) in world coordinates, rotation R = R_x(pitch) R_z(roll)
+    Convention: camera centre (x, -height, z) in world coordinates, rotation R = R_x(pitch) R_z(roll)
     (module docstring); positive pitch looks up.
     """
 
@@ -82,6 +129,7 @@ class CameraPose:
     pitch: float = 0.0
     roll: float = 0.0
     x: float = 0.0
+    z: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -269,6 +317,31 @@ def random_pose(seed: int) -> CameraPose:
                       roll=math.radians(rng.uniform(-1.5, 1.5)), x=float(rng.uniform(-1.0, 1.0)))
 
 
+def _preset_pose(preset: str, seed: int, street: Optional[Street]) -> CameraPose:
+    pose = random_pose(seed)
+    if preset != "panorama":
+        return pose
+    assert street is not None
+    rng = np.random.default_rng([int(seed), 2])
+    margin = 0.5
+    for _ in range(1000):
+        z = float(rng.uniform(30.0, 80.0))
+        C = np.array([pose.x, -pose.height, z])
+        if not np.any(np.all((street.boxes[:, :3] - margin < C) & (C < street.boxes[:, 3:] + margin), axis=1)):
+            return CameraPose(height=pose.height, pitch=0.0, roll=0.0, x=pose.x, z=z)
+    raise RuntimeError(f"no free panorama position in street {seed}")  # pragma: no cover - never seen
+
+
+def preset_pose(preset: str, seed: int) -> CameraPose:
+    """The camera pose of frame ``seed`` of a preset (``render_frame``). The car cameras (kitti, wide, fisheye190,
+    kitti360: looking forward along the street) take ``random_pose(seed)``. The panorama is level (pitch = roll
+    = 0, as gravity-aligned panoramas are, so the horizon is the middle row) at random_pose's height (1.5-1.8 m,
+    head height) and lateral offset, 30-80 m into the street (its back half sees 70 m or more of street
+    instead of the street's end at z = -40 m) and at least 0.5 m clear of every box (cars)."""
+    _preset(preset)
+    return _preset_pose(preset, seed, make_street(seed) if preset == "panorama" else None)
+
+
 def camera_rotation(pose: CameraPose) -> np.ndarray:
     """Camera-to-world rotation (3, 3): R = R_x(pitch) R_z(roll) (module docstring)."""
     cp, sp, cr, sr = math.cos(pose.pitch), math.sin(pose.pitch), math.cos(pose.roll), math.sin(pose.roll)
@@ -433,41 +506,232 @@ def _windows(street: Street, obj: np.ndarray, u: np.ndarray, v: np.ndarray, top:
     return (v >= 3.0) & (v <= top - 0.6) & (fv >= 0.8) & (fv <= 2.3) & (np.abs(fu - bay / 2) <= 0.6) & (bay > 0)
 
 
-def cast(street: Street, K: np.ndarray, size: tuple[int, int], pose: CameraPose = CameraPose()) -> dict[str, np.ndarray]:
-    """The nearest hit of every pixel's ray.
+def _camera_arg(camera: Any) -> Any:
+    """A Camera as is (a camera dict via ``camera_from_dict``), anything else as a pinhole K (3, 3) float64."""
+    if isinstance(camera, Camera):
+        return camera
+    if isinstance(camera, Mapping):
+        return camera_from_dict(camera)
+    return np.asarray(camera, dtype=np.float64)
 
-    Returns ``"t"`` (H, W) float64 z-depth (inf where nothing is hit), ``"normal"`` (H, W, 3) world normals
-    facing the camera (0 for sky), ``"material"`` (H, W) int16 ids of ``MATERIALS`` (markings and windows
-    resolved), ``"object"`` (H, W) int32 primitive index (-1 for sky), ``"point"`` (H, W, 3) world hit points
-    (0 for sky) and ``"dirs"`` (H, W, 3) world ray directions (z component 1 in the camera frame).
 
-    Convention: rays d = R K^-1 (i, j, 1) for pixel centres (i, j), so t is the z-depth (module docstring).
+def _size_pose(camera: Any, size: Any, pose: CameraPose) -> tuple[tuple[int, int], CameraPose]:
+    if isinstance(size, CameraPose):  # cast(street, camera, pose)
+        size, pose = None, size
+    if isinstance(camera, Camera):
+        H, W = (int(v) for v in camera.image_size)
+        if size is not None and (int(size[0]), int(size[1])) != (H, W):
+            raise ValueError(f"image size {tuple(size)} differs from the camera's (H, W) = {(H, W)}")
+        return (H, W), pose
+    if size is None:
+        raise ValueError("a pinhole K needs the image size (H, W); a patchwrap.cameras Camera carries its own")
+    return (int(size[0]), int(size[1])), pose
+
+
+#: Side (pixels) of the square tiles that cull primitives for a general camera.
+_TILE = 16
+#: Angular slack (radians) of the culling tests: far above the rounding of the angles, far below a pixel.
+_SLACK = 1e-6
+#: Rows per band of a general camera's cast and of shading: keeps every temporary small (a few MB).
+_BAND = 128
+
+
+class _Tiles:
+    """The pixels of a general camera in square tiles, each bounded by a cone of directions (axis, half-angle)
+    and by the range of each ray component: what culls a primitive without projecting it through the camera.
+
+    Conservative: for every valid pixel ray r of a tile, angle(r, axis) <= half and lo <= r <= hi (exact over
+    the tile's pixel centres: they are the only rays cast). Invalid pixels ride on the tile axis (their hits
+    are dropped); tiles without a valid pixel are left out.
     """
-    H, W = int(size[0]), int(size[1])
+
+    def __init__(self, dirs: np.ndarray, valid: np.ndarray, tile: Optional[int] = None) -> None:
+        tile = _TILE if tile is None else int(tile)
+        H, W = valid.shape
+        self.shape, self.tile = (H, W), tile
+        self.grid = (-(-H // tile), -(-W // tile))
+        D = self.split(dirs, 0.0)
+        V = self.split(valid, False)
+        self.ids = np.nonzero(V.any(axis=1))[0]
+        D, V = D[self.ids], V[self.ids]
+        axis = (D * V[..., None]).sum(axis=1)
+        norm = np.linalg.norm(axis, axis=-1)
+        axis = axis / np.maximum(norm, _TINY)[:, None]
+        np.copyto(D, axis[:, None, :], where=~V[..., None])
+        self.dirs = D
+        # arccos of the smallest cosine: off by < 1e-7 rad near 0 (rounding), which _SLACK covers
+        half = np.arccos(np.clip(np.einsum("tpi,ti->tp", D, axis).min(axis=1), -1.0, 1.0))
+        self.axis, self.half = axis, np.where(norm > 1e-6, half, math.pi)
+        self.lo, self.hi = self.dirs.min(axis=1), self.dirs.max(axis=1)
+
+    def split(self, image: np.ndarray, fill: Any) -> np.ndarray:
+        """(H, W, ...) -> (tiles, tile * tile, ...) in row-major tile order, padded with ``fill``."""
+        (H, W), (ny, nx), s = self.shape, self.grid, self.tile
+        padded = np.full((ny * s, nx * s, *image.shape[2:]), fill, dtype=image.dtype)
+        padded[:H, :W] = image
+        return padded.reshape(ny, s, nx, s, *image.shape[2:]).swapaxes(1, 2).reshape(ny * nx, s * s, *image.shape[2:])
+
+    def merge(self, tiles: np.ndarray, fill: Any) -> np.ndarray:
+        """The inverse of ``split`` for the kept tiles: (kept tiles, tile * tile, ...) -> (H, W, ...)."""
+        (H, W), (ny, nx), s = self.shape, self.grid, self.tile
+        tail = tiles.shape[2:]
+        full = np.full((ny * nx, s * s, *tail), fill, dtype=tiles.dtype)
+        full[self.ids] = tiles
+        return full.reshape(ny, nx, s, s, *tail).swapaxes(1, 2).reshape(ny * s, nx * s, *tail)[:H, :W]
+
+    def select(self, bound: _Bound) -> np.ndarray:
+        """Indices (into the kept tiles) of the tiles whose rays can hit the box of ``bound`` (``_bound``)."""
+        ok = np.ones(len(self.ids), dtype=bool)
+        for a, sign in bound.sides:
+            ok &= self.hi[:, a] > 0.0 if sign > 0 else self.lo[:, a] < 0.0
+        if bound.axis is not None:
+            ok &= np.arccos(np.clip(self.axis @ bound.axis, -1.0, 1.0)) <= self.half + bound.half + _SLACK
+        return np.nonzero(ok)[0]
+
+
+@dataclass(frozen=True)
+class _Bound:
+    """What culls a world box [lo, hi] seen from C (``_bound``): ``sides`` (axis, sign) that every ray reaching it
+    must have (sign of that ray component), and a cone (``axis``, ``half``) holding it, or axis None."""
+
+    sides: tuple[tuple[int, int], ...]
+    axis: Optional[np.ndarray]
+    half: float
+
+
+def _bound(lo: np.ndarray, hi: np.ndarray, C: np.ndarray) -> _Bound:
+    """Two conservative tests for the rays from C that can hit the box [lo, hi]: a box entirely on one side of C
+    along an axis needs rays with that component's sign; a box whose corners lie within a cone of half-angle
+    under 90 degrees about the direction of its centre lies within that cone (a convex set), so a tile of rays
+    can only hit it if the angle between the axes is at most the sum of the half-angles. A box containing C,
+    or too close to bound, has no cone."""
+    sides = tuple((a, 1 if lo[a] > C[a] else -1) for a in range(3) if lo[a] > C[a] or hi[a] < C[a])
+    centre = 0.5 * (lo + hi) - C
+    length = float(np.linalg.norm(centre))
+    if length > 0.0:
+        axis = centre / length
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]) - C
+        half = float(np.arctan2(np.linalg.norm(np.cross(corners, axis), axis=-1), corners @ axis).max())
+        if half < 0.5 * math.pi - 1e-3:
+            return _Bound(sides, axis, half)
+    return _Bound(sides, None, math.pi)
+
+
+#: Unit rays and valid pixels of the cameras cast through recently (unprojecting a distorted camera's every pixel
+#: is an iterative solve: once per camera, not once per frame).
+_RAY_CACHE: weakref.WeakKeyDictionary[Camera, tuple[np.ndarray, np.ndarray]] = weakref.WeakKeyDictionary()
+
+
+def _camera_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(unit rays (H, W, 3) float64, valid (H, W) bool) of a camera's pixel centres, read-only and cached per
+    camera object: ``Camera.pixel_rays`` in float64 (its valid is ``valid_mask()``), invalid rays set to +z."""
+    cached = _RAY_CACHE.get(camera)
+    if cached is None:
+        rays, ok = camera.pixel_rays(dtype=torch.float64)
+        valid = ok.detach().cpu().numpy().astype(bool)
+        rays = np.where(valid[..., None], rays.detach().cpu().numpy().astype(np.float64), np.array([0.0, 0.0, 1.0]))
+        rays.setflags(write=False)
+        valid.setflags(write=False)
+        cached = _RAY_CACHE[camera] = (rays, valid)
+    return cached
+
+
+def _view(camera: Any, size: tuple[int, int], pose: CameraPose) -> dict[str, Any]:
+    """World rays of every pixel: ``dirs`` (H, W, 3), ``valid`` (H, W), ``K`` (pinhole: rays R K^-1 p, culled by
+    ``_screen_box``) or None (general camera: unit rays R r, culled by ``_Tiles``), ``ray_z`` (H, W) the camera-frame
+    z of the unit ray (None for a pinhole), ``R``, ``C``."""
     R = camera_rotation(pose)
-    C = np.array([pose.x, -pose.height, 0.0])
-    dirs = _rays(K, (H, W), R)
-    best = np.full((H, W), np.inf)
-    normal = np.zeros((H, W, 3))
-    obj = np.full((H, W), -1, dtype=np.int32)
-    index = 0
-    for kind in ("rects", "boxes", "cylinders", "spheres"):
-        for g in getattr(street, kind):
-            window = _screen_box(*_bounds(kind, g), K, R, C, (H, W))
-            if window is not None:
-                t, n = _HIT[kind](C, dirs[window], g)
-                bv, nv, ov = best[window], normal[window], obj[window]
-                m = t < bv
-                bv[m] = t[m]
-                nv[m] = n[m]
-                ov[m] = index
-            index += 1
+    C = np.array([pose.x, -pose.height, pose.z])
+    if not isinstance(camera, Camera):
+        return {"dirs": _rays(camera, size, R), "valid": np.ones(size, dtype=bool), "K": camera, "ray_z": None,
+                "R": R, "C": C}
+    if camera.is_pinhole:
+        K = np.asarray(camera.pinhole_K(), dtype=np.float64)
+        valid = np.asarray(camera.valid_mask(), dtype=bool)
+        return {"dirs": _rays(K, size, R), "valid": valid, "K": K, "ray_z": None, "R": R, "C": C}
+    rays, valid = _camera_rays(camera)
+    return {"dirs": rays @ R.T, "valid": valid.copy(), "K": None, "ray_z": rays[..., 2], "R": R, "C": C}
+
+
+def cast(street: Street, camera: Any, size: Any = None, pose: CameraPose = CameraPose()) -> dict[str, np.ndarray]:
+    """The nearest hit of every pixel's ray, through a pinhole K (3, 3) of image size ``size`` = (H, W) or through
+    a ``patchwrap.cameras`` Camera (its own size; ``size``, when given, must equal it; ``cast(street, camera,
+    pose)`` is accepted too).
+
+    Returns ``"t"`` (H, W) float64 hit parameter along ``"dirs"`` (inf where nothing is hit): the z-depth for a
+    pinhole, the distance for a general camera; ``"z"`` (H, W) camera z-depth (inf where nothing is hit, 0 where
+    the hit is at or beyond 90 degrees off axis: undefined); ``"distance"`` (H, W) distance ||X|| from the camera
+    centre (inf where nothing is hit); ``"valid"`` (H, W) bool, the pixels the camera sees (all for a K; a
+    camera's ``valid_mask()``: invalid pixels hit nothing); ``"normal"`` (H, W, 3) world normals facing the camera
+    (0 for sky); ``"material"`` (H, W) int16 ids of ``MATERIALS`` (markings and windows resolved; sky for invalid
+    pixels too); ``"object"`` (H, W) int32 primitive index (-1 for sky and invalid pixels); ``"point"`` (H, W, 3)
+    world hit points (0 for sky) and ``"dirs"`` (H, W, 3) world ray directions (pinhole: z component 1 in the
+    camera frame; general camera: unit rays).
+
+    Convention: module docstring. A camera whose ``is_pinhole`` holds is cast as its K (exact z-depth).
+    """
+    camera = _camera_arg(camera)
+    (H, W), pose = _size_pose(camera, size, pose)
+    view = _view(camera, (H, W), pose)
+    C, dirs, valid, K = view["C"], view["dirs"], view["valid"], view["K"]
+    if K is not None:
+        R, index = view["R"], 0
+        best = np.full((H, W), np.inf)
+        normal = np.zeros((H, W, 3))
+        obj = np.full((H, W), -1, dtype=np.int32)
+        for kind in ("rects", "boxes", "cylinders", "spheres"):
+            for g in getattr(street, kind):
+                window = _screen_box(*_bounds(kind, g), K, R, C, (H, W))
+                if window is not None:
+                    t, n = _HIT[kind](C, dirs[window], g)
+                    bv, nv, ov = best[window], normal[window], obj[window]
+                    m = t < bv
+                    bv[m] = t[m]
+                    nv[m] = n[m]
+                    ov[m] = index
+                index += 1
+    else:
+        prims = [(kind, g, _bound(*_bounds(kind, g), C)) for kind in ("rects", "boxes", "cylinders", "spheres")
+                 for g in getattr(street, kind)]
+        best = np.full((H, W), np.inf)
+        normal = np.zeros((H, W, 3))
+        obj = np.full((H, W), -1, dtype=np.int32)
+        for y0 in range(0, H, _BAND):  # bands of rows: bounded temporaries, whatever the image size
+            band = slice(y0, min(H, y0 + _BAND))
+            tiles = _Tiles(dirs[band], valid[band])
+            tbest = np.full(tiles.dirs.shape[:2], np.inf)
+            tnormal = np.zeros(tiles.dirs.shape)
+            tobj = np.full(tiles.dirs.shape[:2], -1, dtype=np.int32)
+            for index, (kind, g, bound) in enumerate(prims):
+                sel = tiles.select(bound)
+                if len(sel):
+                    t, n = _HIT[kind](C, tiles.dirs[sel], g)
+                    rows, cols = np.nonzero(t < tbest[sel])
+                    if len(rows):
+                        at = sel[rows], cols
+                        tbest[at] = t[rows, cols]
+                        tnormal[at] = n[rows, cols]
+                        tobj[at] = index
+            best[band], normal[band], obj[band] = tiles.merge(tbest, np.inf), tiles.merge(tnormal, 0.0), tiles.merge(tobj, -1)
+    if not valid.all():
+        obj[~valid] = -1
+        normal[~valid] = 0.0
     hit = obj >= 0
     t = np.where(hit, best, np.inf)
-    point = np.where(hit[..., None], C + np.where(hit, best, 0.0)[..., None] * dirs, 0.0)
+    found = np.where(hit, best, 0.0)
+    point = dirs * found[..., None]  # in place from here: C + t d, 0 for sky (few full-size temporaries)
+    point += C
+    point[~hit] = 0.0
+    if K is not None:
+        distance = np.where(hit, found * np.linalg.norm(dirs, axis=-1), np.inf)
+        z = t
+    else:
+        distance = t
+        z = np.where(hit, np.where(view["ray_z"] > 0.0, found * view["ray_z"], 0.0), np.inf)
     material = np.where(hit, street.material[np.maximum(obj, 0)], _M["sky"]).astype(np.int16)
-    road = material == _M["road"]
-    material[road & _markings(street, point[..., 0], point[..., 2])] = _M["marking"]
+    rows, cols = np.nonzero(material == _M["road"])
+    paint = _markings(street, point[rows, cols, 0], point[rows, cols, 2])
+    material[rows[paint], cols[paint]] = _M["marking"]
     wall = (material == _M["building"]) & (np.abs(normal[..., 1]) < 0.5)
     if wall.any():
         u, v = _face_coords(point[wall], normal[wall])
@@ -476,11 +740,13 @@ def cast(street: Street, K: np.ndarray, size: tuple[int, int], pose: CameraPose 
         rows, cols = np.nonzero(wall)
         glass = _windows(street, o, u, v, top)
         material[rows[glass], cols[glass]] = _M["window"]
-    return {"t": t, "normal": normal, "material": material, "object": obj, "point": point, "dirs": dirs}
+    return {"t": t, "z": z, "distance": distance, "valid": valid, "normal": normal, "material": material,
+            "object": obj, "point": point, "dirs": dirs}
 
 
 def _texture(street: Street, hit: dict[str, np.ndarray]) -> np.ndarray:
-    """Albedo (H, W, 3) of hit pixels: per-object colour times metric textures (noise on 5 cm cells)."""
+    """Albedo (..., 3) of hit pixels (maps of any one shape, e.g. the hit pixels only): per-object colour times
+    metric textures (noise on 5 cm cells)."""
     obj, material, point, normal = hit["object"], hit["material"], hit["point"], hit["normal"]
     albedo = street.albedo[np.maximum(obj, 0)].copy()
     u, v = _face_coords(point, normal)
@@ -510,44 +776,97 @@ def _sky(dirs: np.ndarray) -> np.ndarray:
     return _SKY_HORIZON * (1.0 - up) + _SKY_ZENITH * up
 
 
-def render(street: Street, K: np.ndarray, size: tuple[int, int],
-           pose: CameraPose = CameraPose()) -> tuple[np.ndarray, np.ndarray]:
-    """RGB (H, W, 3) uint8 and z-depth (H, W) float32 metres (0 where the ray hits nothing: sky) of the street
-    seen by a pinhole camera K of image size (H, W) at ``pose``.
+def _shade(street: Street, hit: dict[str, np.ndarray]) -> np.ndarray:
+    """RGB (H, W, 3) uint8 of a cast: shaded texture with haze, sky gradient where nothing is hit, black outside
+    the camera's valid pixels."""
+    image = np.empty((*hit["object"].shape, 3), dtype=np.uint8)
+    for y0 in range(0, image.shape[0], _BAND):  # per pixel: bands of rows and hit pixels only give the same values
+        band = {key: hit[key][y0:y0 + _BAND] for key in ("object", "material", "point", "normal", "dirs", "distance",
+                                                          "valid")}
+        found = band["object"] >= 0
+        rgb = _sky(band["dirs"])
+        seen = {key: band[key][found] for key in ("object", "material", "point", "normal")}
+        shade = 0.5 + 0.62 * np.maximum(seen["normal"] @ _SUN, 0.0)
+        colour = _texture(street, seen) * shade[..., None]
+        haze = (1.0 - np.exp(-band["distance"][found] / 900.0))[..., None]
+        rgb[found] = colour * (1.0 - haze) + _SKY_HORIZON * haze
+        rgb[~band["valid"]] = 0.0
+        image[y0:y0 + _BAND] = np.clip(rgb * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
+    return image
 
-    Convention: pixel centres at integer coordinates; depth is the camera z-depth (module docstring).
+
+def _depth(hit: dict[str, np.ndarray], kind: str) -> np.ndarray:
+    if kind not in DEPTH_KINDS:
+        raise ValueError(f"unknown depth kind {kind!r}; kinds: {', '.join(DEPTH_KINDS)}")
+    return np.where(hit["object"] < 0, 0.0, hit[kind]).astype(np.float32)
+
+
+def render(street: Street, camera: Any, size: Any = None, pose: CameraPose = CameraPose(), *,
+           depth_kind: Optional[str] = None) -> tuple[np.ndarray, np.ndarray]:
+    """RGB (H, W, 3) uint8 and depth (H, W) float32 metres (0 where the ray hits nothing: sky, where the camera
+    sees nothing, and for "z" at or beyond 90 degrees off axis) of the street seen at ``pose`` by a pinhole
+    camera K of image size (H, W) or by a ``patchwrap.cameras`` Camera (``cast``'s arguments).
+
+    ``depth_kind``: "z" (camera z-depth) or "distance" (||X||); by default "z" for a K, else the camera's
+    ``default_depth_kind`` (z for pinhole and OpenCV, distance for fisheye, MEI and panoramas). Pixels outside
+    the camera's valid pixels are black.
+
+    Convention: pixel centres at integer coordinates (module docstring).
     """
-    hit = cast(street, K, size, pose)
-    sky = hit["object"] < 0
-    shade = 0.5 + 0.62 * np.maximum(hit["normal"] @ _SUN, 0.0)
-    rgb = _texture(street, hit) * shade[..., None]
-    distance = np.where(sky, 0.0, hit["t"]) * np.linalg.norm(hit["dirs"], axis=-1)
-    haze = (1.0 - np.exp(-distance / 900.0))[..., None]
-    rgb = rgb * (1.0 - haze) + _SKY_HORIZON * haze
-    rgb = np.where(sky[..., None], _sky(hit["dirs"]), rgb)
-    image = np.clip(rgb * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
-    depth = np.where(sky, 0.0, hit["t"]).astype(np.float32)
-    return image, depth
+    camera = _camera_arg(camera)
+    kind = depth_kind if depth_kind is not None else (camera.default_depth_kind if isinstance(camera, Camera) else "z")
+    if kind not in DEPTH_KINDS:
+        raise ValueError(f"unknown depth kind {kind!r}; kinds: {', '.join(DEPTH_KINDS)}")
+    hit = cast(street, camera, size, pose)
+    return _shade(street, hit), _depth(hit, kind)
+
+
+def _is_pinhole_preset(preset: str) -> bool:
+    return not isinstance(_preset(preset), Camera)
 
 
 def render_frame(seed: int, preset: str = "kitti") -> dict[str, Any]:
-    """One evaluation item: street ``make_street(seed)`` seen by the preset camera at ``random_pose(seed)``:
-    ``{"image": (H, W, 3) uint8, "depth": (H, W) float32 (0 = sky), "K": (3, 3) float64, "name"}``."""
-    size, K = preset_camera(preset)
-    image, depth = render(make_street(seed), K, size, random_pose(seed))
-    return {"image": image, "depth": depth, "K": K, "name": f"{preset}_{int(seed):06d}"}
+    """One evaluation item: street ``make_street(seed)`` seen by the preset camera at ``preset_pose(preset, seed)``:
+    ``{"image": (H, W, 3) uint8, "depth": (H, W) float32 (0 = sky / no depth) of kind "depth_kind", "K": (3, 3)
+    float64 (pinhole presets only), "name", "camera": the patchwrap.cameras Camera (``preset_source_camera``),
+    "depth_kind": the camera's default_depth_kind ("z" for pinhole presets, "distance" for the others), "z" and
+    "distance": (H, W) float32 both depth kinds ("depth" is one of them; z is 0 at or beyond 90 degrees off
+    axis), "valid_mask": (H, W) bool the pixels the camera sees}``."""
+    pinhole = _is_pinhole_preset(preset)
+    camera = preset_source_camera(preset)
+    street = make_street(seed)
+    pose = _preset_pose(preset, seed, street)
+    if pinhole:
+        size, K = preset_camera(preset)
+        hit = cast(street, K, size, pose)
+    else:
+        hit = cast(street, camera, pose=pose)
+    kind = camera.default_depth_kind
+    maps = {k: _depth(hit, k) for k in DEPTH_KINDS}
+    item: dict[str, Any] = {"image": _shade(street, hit), "depth": maps[kind]}
+    if pinhole:
+        item["K"] = K
+    item.update({"name": f"{preset}_{int(seed):06d}", "camera": camera, "depth_kind": kind, **maps,
+                 "valid_mask": hit["valid"]})
+    return item
+
+
+def _camera_json(camera: Camera) -> str:
+    return json.dumps(camera.to_dict(), sort_keys=True)
 
 
 class StreetWorld:
-    """Street-world frames as an evaluation data set (the item format of ``patchwrap.evals.datasets``).
+    """Street-world frames as an evaluation data set (the item format of ``patchwrap.evals.datasets``, plus the
+    camera keys of ``render_frame``).
 
     Item i is ``render_frame(seeds[i], preset)``. With ``cache_dir``, each frame is cached as
-    ``cache_dir/{name}.npz`` (written atomically) and read back from there on later calls.
+    ``cache_dir/{name}.npz`` (written atomically) and read back from there on later calls; a cache file of
+    another camera or of an older format (without the camera keys) is rendered again and replaced.
     """
 
     def __init__(self, preset: str = "kitti", seeds: Iterable[int] = range(0, 100),
                  cache_dir: Optional[PathLike] = None) -> None:
-        preset_camera(preset)
+        _preset(preset)
         self.preset = preset
         self.seeds = seeds if isinstance(seeds, range) else [int(s) for s in seeds]
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -564,24 +883,58 @@ class StreetWorld:
         """Name of item i."""
         return f"{self.preset}_{int(self.seeds[i]):06d}"
 
+    def _read(self, path: Path) -> Optional[dict[str, Any]]:
+        camera = preset_source_camera(self.preset)
+        with np.load(path) as z:
+            if "camera" not in z.files or str(z["camera"]) != _camera_json(camera):
+                return None
+            kind = str(z["depth_kind"])
+            other = "distance" if kind == "z" else "z"
+            item: dict[str, Any] = {"image": z["image"], "depth": z["depth"]}
+            if "K" in z.files:
+                item["K"] = z["K"]
+            item.update({"name": str(z["name"]), "camera": camera, "depth_kind": kind, kind: item["depth"],
+                         other: z[other], "valid_mask": z["valid_mask"]})
+        return item
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         seed = int(self.seeds[i])
         if self.cache_dir is None:
             return render_frame(seed, self.preset)
         path = self.cache_dir / f"{self.name(i)}.npz"
         if path.is_file():
-            with np.load(path) as z:
-                return {"image": z["image"], "depth": z["depth"], "K": z["K"], "name": str(z["name"])}
+            item = self._read(path)
+            if item is not None:
+                return item
         item = render_frame(seed, self.preset)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write(path, lambda tmp: np.savez(tmp, image=item["image"], depth=item["depth"], K=item["K"],
-                                                name=np.array(item["name"])))
+        kind = item["depth_kind"]
+        other = "distance" if kind == "z" else "z"
+        arrays = {"image": item["image"], "depth": item["depth"], "name": np.array(item["name"]),
+                  "camera": np.array(_camera_json(item["camera"])), "depth_kind": np.array(kind),
+                  other: item[other], "valid_mask": item["valid_mask"]}
+        if "K" in item:
+            arrays["K"] = item["K"]
+        atomic_write(path, lambda tmp: np.savez(tmp, **arrays))
         return item
+
+
+def _write_mask(path: Path, mask: np.ndarray) -> Path:
+    def write(tmp: str) -> None:
+        if not cv2.imwrite(tmp, np.where(mask, 255, 0).astype(np.uint8)):
+            raise OSError(f"OpenCV could not write {tmp}")
+
+    return atomic_write(path, write)
 
 
 def write_manifest(out_dir: PathLike, preset: str, seeds: Iterable[int]) -> Path:
     """Write frames as ``{name}.png`` (RGB), ``{name}_depth.png`` (uint16, metres x 256, 0 = invalid, clipped at
-    255.99 m) and ``manifest.json`` (the format of ``patchwrap.evals.datasets.ManifestDataset``); returns the manifest."""
+    255.99 m) and ``manifest.json`` (the format of ``patchwrap.evals.datasets.ManifestDataset``); returns the
+    manifest. Pinhole presets: entries ``{"image", "depth", "depth_scale", "K", "source"}``. Other presets: the
+    depth is the camera's default kind and entries are ``{"image", "depth", "depth_scale", "depth_kind", "camera":
+    Camera.to_dict(), "valid_mask": "{name}_valid.png" (uint8, 255 = the camera sees the pixel), "source"}``, the
+    form of ``/work/shared/data/kitti360_fisheye/manifest.json``."""
+    _preset(preset)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     entries = []
@@ -590,6 +943,13 @@ def write_manifest(out_dir: PathLike, preset: str, seeds: Iterable[int]) -> Path
         name = frame["name"]
         write_image(out / f"{name}.png", frame["image"])
         write_depth_png(out / f"{name}_depth.png", frame["depth"], scale=256.0)
-        entries.append({"image": f"{name}.png", "depth": f"{name}_depth.png", "depth_scale": 256.0,
-                        "K": frame["K"].tolist(), "source": f"patchwrap street world, seed {int(seed)}"})
+        source = f"patchwrap street world, seed {int(seed)}"
+        if "K" in frame:
+            entries.append({"image": f"{name}.png", "depth": f"{name}_depth.png", "depth_scale": 256.0,
+                            "K": frame["K"].tolist(), "source": source})
+        else:
+            _write_mask(out / f"{name}_valid.png", frame["valid_mask"])
+            entries.append({"image": f"{name}.png", "depth": f"{name}_depth.png", "depth_scale": 256.0,
+                            "depth_kind": frame["depth_kind"], "camera": frame["camera"].to_dict(),
+                            "valid_mask": f"{name}_valid.png", "source": f"{source}, {preset} camera"})
     return write_json(out / "manifest.json", entries)

@@ -103,7 +103,9 @@ class CityscapesData(_DataSource):
 
 class FactoryData(_DataSource):
     """Any data set object built by ``factory`` (``module:callable``) with ``kwargs``; its items must be
-    ``{"image", "depth", "K", "name"}`` like the evaluation readers'."""
+    ``{"image", "depth", "K", "name"}`` like the evaluation readers', or carry ``"camera"`` (any
+    ``patchwrap.cameras`` camera or its dict) instead of ``"K"``, and optionally ``"depth_kind"``
+    ("z" or "distance"; default the camera's own)."""
 
     kind: Literal["factory"]
     factory: str
@@ -127,8 +129,11 @@ class PatchConfig(_Section):
     size: Optional[tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]]] = None
     focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
     patches_per_image: int = Field(4, ge=1)
-    padding: float = Field(0.0, ge=0.0, lt=1.0)
+    #: None: 0 for pinhole sources, ``patchwrap.fov.DEFAULT_FOV_PADDING`` for warp patches of other cameras.
+    padding: Optional[float] = Field(None, ge=0.0, lt=1.0)
     rotation: Literal["upright", "paper"] = "upright"
+    #: The "down" direction of upright patches in the source camera frame (gravity, when the rig is not level).
+    down: tuple[float, float, float] = (0.0, 1.0, 0.0)
     augment: bool = True
     flip_probability: float = Field(0.5, ge=0.0, le=1.0)
     max_roll_deg: float = Field(5.0, ge=0.0, lt=90.0)

@@ -310,8 +310,8 @@ def _resolve_patches(cfg: TrainConfig, adapter: DepthAdapter, dataset) -> tuple[
     if size is None:
         item = dataset[0]
         image = np.asarray(item["image"])
-        layout = plan_layout(image.shape[:2], item["K"], constraints=c, method=p.method, focal=focal, padding=p.padding,
-                             rotation=p.rotation)
+        layout = plan_layout(image.shape[:2], _item_camera(item), constraints=c, method=p.method, focal=focal,
+                             padding=p.padding, rotation=p.rotation, down=p.down)
         size = layout.patch_size
         focal = layout.focal if p.method == "warp" else None
     tf = plan_model_input(tuple(size), c)
@@ -344,7 +344,7 @@ def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, dev
     v = cfg.validation
     method = v.method or cfg.patches.method
     opts: dict[str, Any] = dict(method=method, batch_size=v.batch_size, device=device,
-                                padding=cfg.patches.padding, rotation=cfg.patches.rotation)
+                                padding=cfg.patches.padding, rotation=cfg.patches.rotation, down=cfg.patches.down)
     if method != "full" and size is not None:
         opts["patch_size"] = size
     if method == "warp" and focal is not None and adapter.constraints.render_focal is None:
@@ -358,7 +358,7 @@ def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, dev
         n = len(dataset) if v.max_images is None else min(v.max_images, len(dataset))
         for i in range(n):
             item = dataset[i]
-            pred = wrapper.predict(item["image"], item["K"])
+            pred = wrapper.predict(item["image"], _item_camera(item), depth_kind=item.get("depth_kind"))
             rows.append(depth_metrics(pred.depth, item["depth"], pred.valid, min_depth=v.min_depth,
                                       max_depth=v.max_depth, crop=v.crop))
     dropped = wrapper.masked_pixels
@@ -366,6 +366,28 @@ def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, dev
         warnings.warn(f"validation dropped {dropped} patch pixels with non-finite or non-positive depth",
                       RuntimeWarning, stacklevel=2)
     return {**aggregate(rows), "dropped_pixels": dropped}
+
+
+def _item_camera(item: dict[str, Any]) -> Any:
+    """What an item is seen by: its pinhole ``"K"`` when it has one and no other camera (as before cameras
+    existed), else its ``"camera"`` (any ``patchwrap.cameras`` camera, or its dict)."""
+    from patchwrap.cameras import as_camera
+
+    camera = item.get("camera")
+    if camera is not None:
+        camera = as_camera(camera, np.asarray(item["image"]).shape[:2], "camera")
+    if camera is None or (camera.is_pinhole and "K" in item):
+        return item["K"]
+    return camera
+
+
+def _item_focal(item: dict[str, Any]) -> float:
+    """The focal warp patches of an item default to (``PatchDataset``): fy of a K, else the camera's
+    ``focal_per_radian`` (fy of a pinhole)."""
+    camera = _item_camera(item)
+    if hasattr(camera, "focal_per_radian"):
+        return float(camera.focal_per_radian)
+    return Intrinsics.from_matrix(camera).fy
 
 
 def _mark_training_focal(model: Any, focal: Optional[float]) -> None:
@@ -392,7 +414,8 @@ def _training_patches(cfg: TrainConfig, adapter: DepthAdapter, train_set: Sequen
     size, focal = _resolve_patches(cfg, adapter, train_set)
     p = cfg.patches
     patches = PatchDataset(train_set, method=p.method, patch_size=size, focal=focal, patches_per_image=p.patches_per_image,
-                           padding=p.padding, rotation=p.rotation, augment=p.augment, flip_probability=p.flip_probability,
+                           padding=p.padding, rotation=p.rotation, down=p.down, augment=p.augment,
+                           flip_probability=p.flip_probability,
                            max_roll_deg=p.max_roll_deg, jitter=p.jitter, fill=adapter.constraints.pad_value, seed=cfg.seed)
     if size is None:
         h, w = np.asarray(train_set[0]["image"]).shape[:2]
@@ -877,7 +900,7 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device, resume: bool) -> Pa
     transform = plan_model_input(size, adapter.constraints)
     loss_fn = build_loss(cfg.loss, adapter)
     # the focal the patches are seen at (crop and full: the image's; warp without focal: each image's fy)
-    _mark_training_focal(adapter.model, focal if focal is not None else Intrinsics.from_matrix(train_set[0]["K"]).fy)
+    _mark_training_focal(adapter.model, focal if focal is not None else _item_focal(train_set[0]))
 
     optimizer = _build_optimizer(adapter, cfg.optimizer)
     sampler = torch.utils.data.DistributedSampler(patches, num_replicas=d.world, rank=d.rank, shuffle=True,

@@ -13,7 +13,14 @@ return the same kind. The math is written once against a small array namespace (
 numpy arrays and CPU tensors without gradients run in numpy (zero-copy, by cache-sized chunks of
 points, warnings off), CUDA tensors and tensors that need gradients in torch; float16/bfloat16 are
 computed in float32. Distorted models unproject by Newton's method and keep a pixel only where the
-re-projection error is below 1e-6 px (float64) or 1e-3 px (float32). The monotonic region of each
+re-projection error is below 1e-6 px (float64) or 1e-3 px (float32). The solve is a fast path checked
+by that re-projection, then a robust one for what it leaves: a few fixed Newton iterations from a
+start read off a per-camera table of the inverse radial distortion (for whole images: from the
+solution on a coarse grid of pixels, bilinearly interpolated), accepted where the re-projection error
+is below 1e-3 of the tolerance (float64); every other pixel, unless it provably has no valid solution,
+is solved again from scratch by Newton iterations run to convergence. Pixel grids (``valid_mask``,
+``pixel_rays``, ``off_axis_angle``, depth conversions) share one float64 solve per camera, also shared
+by the ``with_mask`` / ``with_max_angle`` copies. The monotonic region of each
 distortion is found once per camera: a sweep of the derivative of distorted against undistorted
 radius (or angle), refined by bisection; beyond it points and pixels are invalid. Invalid rays are
 (0, 0, 1) and invalid pixels finite, never NaN. An OpenCV camera whose distortion folds inside its
@@ -29,7 +36,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import KW_ONLY, dataclass
 from functools import cached_property
 from types import SimpleNamespace
-from typing import Any, ClassVar, Optional, Union
+from typing import Any, ClassVar, NamedTuple, Optional, Union
 
 import numpy as np
 import torch
@@ -53,8 +60,20 @@ __all__ = [
 PINHOLE_MAX_ANGLE = math.pi / 2 - 1e-9
 
 _NEWTON_ITERATIONS = 40
-_CPU_CHUNK = 1 << 14
+_CPU_CHUNK = 1 << 13
 _GPU_CHUNK = 1 << 22
+#: Fast path of the iterative unprojections: Newton iterations from the table start (radial-tangential,
+#: Kannala-Brandt) and from the interpolated coarse-grid start (whole images, radial-tangential), nodes
+#: of the start tables, the coarse grid's step (pixels), the step (relative to max(1, |m|)) under which a
+#: fast-path result counts as settled (float64, float32), and the share of the tolerance a fast-path
+#: result must meet to be kept (float64; float32 keeps its tolerance).
+_TABLE_ITERATIONS = 3
+_KB_ITERATIONS = 2
+_GRID_ITERATIONS = 2
+_TABLE_NODES = 4096
+_GRID_STEP = 16
+_SETTLED = (1e-7, 1e-4)
+_STRICT = 1e-3
 _RADIUS_SWEEP = np.concatenate([np.linspace(0.0, 2.0, 4001), np.geomspace(2.0, 1e6, 4000)[1:]])
 _ANGLE_SWEEP = np.linspace(0.0, math.pi, 20001)
 
@@ -86,6 +105,12 @@ _NUMPY = SimpleNamespace(
     empty=lambda like, n: np.empty((n,) + like.shape[1:], dtype=like.dtype),
     all_last=lambda x: x.all(axis=-1),
     is_double=lambda x: x.dtype == np.float64,
+    floor=np.floor,
+    to_index=lambda x: x.astype(np.intp),
+    take=lambda table, i: np.take(table, i),
+    put=lambda a, i, b: _np_put(a, i, b),
+    table=lambda values, like: np.asarray(values, dtype=like.dtype),
+    stack_out=lambda arrays: np.stack(arrays, axis=-1),
 )
 
 _TORCH = SimpleNamespace(
@@ -110,7 +135,18 @@ _TORCH = SimpleNamespace(
     empty=lambda like, n: torch.empty((n,) + tuple(like.shape[1:]), dtype=like.dtype, device=like.device),
     all_last=lambda x: x.all(dim=-1),
     is_double=lambda x: x.dtype == torch.float64,
+    floor=torch.floor,
+    to_index=lambda x: x.long(),
+    take=lambda table, i: table[i],
+    put=lambda a, i, b: a.index_put((i,), b),
+    table=lambda values, like: torch.as_tensor(values, dtype=like.dtype, device=like.device),
+    stack_out=lambda arrays: torch.stack(arrays, dim=-1),
 )
+
+
+def _np_put(a: np.ndarray, i: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a[i] = b
+    return a
 
 
 def _ops(x: Array) -> SimpleNamespace:
@@ -160,18 +196,43 @@ def _as_array(x: Any, name: str, last: int) -> tuple[Array, Callable[[Array], An
     return a, back
 
 
-def _chunked(fn: Callable[[Array], tuple[Array, ...]], a: Array) -> tuple[Array, ...]:
+def _chunked(fn: Callable[[Array], tuple[Any, ...]], a: Array) -> tuple[Array, ...]:
     """fn applied to a (..., C) in chunks of points (all its work is per point): on the CPU, chunks
-    that fit the cache are several times faster than whole-image temporaries. Numpy warnings are off."""
+    that fit the cache are several times faster than whole-image temporaries. Numpy warnings are off.
+
+    Convention: fn takes a flat chunk (n, C) and returns a tuple of outputs, each an array (n,) or a
+    tuple of component arrays (n,) that make an (n, len) output (components avoid the slow numpy
+    reductions and broadcasts over a short last axis).
+    """
     flat = a.reshape(-1, a.shape[-1])
     n = flat.shape[0]
+    xp = _ops(a)
     chunk = _GPU_CHUNK if isinstance(a, torch.Tensor) and a.device.type != "cpu" else _CPU_CHUNK
+    outs: list[Any] = []
     with np.errstate(all="ignore"):
-        first = fn(flat[:chunk])
-        outs = first if n <= chunk else tuple(_ops(a).empty(o, n) for o in first)
-        for i in range(0, n, chunk) if n > chunk else ():
-            for o, part in zip(outs, first if i == 0 else fn(flat[i : i + chunk])):
-                o[i : i + chunk] = part
+        if n <= chunk:
+            outs = [xp.stack_out(o) if isinstance(o, tuple) else o for o in fn(flat)]
+        elif xp is _NUMPY:
+            for i in range(0, n, chunk):
+                parts = fn(flat[i : i + chunk])
+                if i == 0:
+                    outs = [
+                        np.empty((n, len(o)), o[0].dtype) if isinstance(o, tuple) else np.empty((n,) + o.shape[1:], o.dtype)
+                        for o in parts
+                    ]
+                for o, part in zip(outs, parts):
+                    if isinstance(part, tuple):
+                        for c, comp in enumerate(part):
+                            o[i : i + chunk, c] = comp
+                    else:
+                        o[i : i + chunk] = part
+        else:
+            for i in range(0, n, chunk):
+                parts = [xp.stack_out(o) if isinstance(o, tuple) else o for o in fn(flat[i : i + chunk])]
+                if i == 0:
+                    outs = [xp.empty(o, n) for o in parts]
+                for o, part in zip(outs, parts):
+                    o[i : i + chunk] = part
     return tuple(o.reshape(a.shape[:-1] + o.shape[1:]) for o in outs)
 
 
@@ -180,23 +241,53 @@ def _tolerance(xy: Array) -> float:
     return 1e-6 if _ops(xy).is_double(xy) else 1e-3
 
 
-def _off_axis(X: Array) -> Array:
-    """Angle of X (..., 3) to +z."""
-    xp = _ops(X)
-    return xp.atan2(xp.hypot(X[..., 0], X[..., 1]), X[..., 2])
+def _homogeneous(mx: Array, my: Array) -> tuple[Array, Array, Array]:
+    """Components of the unit rays along (m_x, m_y, 1)."""
+    n = _ops(mx).sqrt(mx * mx + my * my + 1)
+    return mx / n, my / n, 1 / n
 
 
-def _axis_rays_where(ok: Array, rays: Array) -> Array:
-    """rays where ok, (0, 0, 1) elsewhere."""
-    xp = _ops(rays)
-    return xp.where(ok[..., None], rays, xp.const([0.0, 0.0, 1.0], rays))
+class _Table(NamedTuple):
+    """Values of a function at nodes t = i / inv_step (i = 0 .. N-1) and the slopes values[i+1] - values[i]
+    (0 after the last node: beyond the table the last value holds)."""
+
+    inv_step: float
+    values: np.ndarray
+    slopes: np.ndarray
 
 
-def _homogeneous_rays(m: Array) -> Array:
-    """Unit rays along (m_x, m_y, 1) for normalised points m (..., 2)."""
-    xp = _ops(m)
-    X = xp.cat((m, m[..., :1] * 0 + 1))
-    return X / xp.norm(X)[..., None]
+def _lookup(t: Array, table: _Table) -> Array:
+    """Linear interpolation of table at t >= 0 (the last value beyond it, and for NaN)."""
+    xp = _ops(t)
+    s = t * table.inv_step
+    top = float(table.values.shape[0] - 1)
+    s = xp.where(s < top, s, top)
+    f = xp.floor(s)
+    i = xp.to_index(f)
+    return xp.take(xp.table(table.values, t), i) + (s - f) * xp.take(xp.table(table.slopes, t), i)
+
+
+def _inverse_table(forward: Callable[[np.ndarray], np.ndarray], slope: Callable[[np.ndarray], np.ndarray],
+                   x_top: float, y_top: float, squared: bool) -> _Table:
+    """Table of the inverse x(y) of forward, increasing on [0, x_top] from forward(0) = 0, at nodes uniform in
+    y over [0, y_top] (or in y^2 over [0, y_top^2] with squared, then of the ratio x / y, 1 / slope(0) at 0).
+
+    Convention: a start for Newton's method, not a solution: np.interp of a sweep, polished by a few
+    Newton steps kept inside [0, x_top].
+    """
+    with np.errstate(all="ignore"):
+        sweep = np.linspace(0.0, x_top, 20001)
+        ys = np.maximum.accumulate(np.nan_to_num(forward(sweep), nan=0.0))
+        nodes = np.linspace(0.0, y_top * y_top if squared else y_top, _TABLE_NODES)
+        y = np.sqrt(nodes) if squared else nodes
+        x = np.interp(y, ys, sweep)
+        for _ in range(4):
+            x = np.clip(x - np.nan_to_num((forward(x) - y) / slope(x), nan=0.0, posinf=0.0, neginf=0.0), 0.0, x_top)
+        if squared:
+            x = np.where(y > 0, x / np.where(y > 0, y, 1.0), 1.0 / float(slope(np.array(0.0))))
+    values = np.ascontiguousarray(x, dtype=np.float64)
+    slopes = np.append(np.diff(values), 0.0)
+    return _Table(float((_TABLE_NODES - 1) / nodes[-1]) if nodes[-1] > 0 else 0.0, values, slopes)
 
 
 def _real(value: Any, name: str) -> float:
@@ -238,7 +329,7 @@ def _monotonic_limit(derivative: Callable[[np.ndarray], np.ndarray], sweep: np.n
     with its predecessor; 80 bisection steps refine it to the last point known to be positive.
     """
     with np.errstate(all="ignore"):
-        positive = derivative(sweep) > 0
+        positive = np.broadcast_to(np.asarray(derivative(sweep) > 0), sweep.shape)
     bad = np.flatnonzero(~positive)
     if bad.size == 0:
         return math.inf
@@ -256,17 +347,39 @@ def _monotonic_limit(derivative: Callable[[np.ndarray], np.ndarray], sweep: np.n
 # ------------------------------------------------------------------------------------------------ distortion
 
 
+def _horner(t: Any, coeffs: tuple[float, ...]) -> Any:
+    """c0 + t (c1 + t (c2 + ...)), trailing zero coefficients left out (the same value, fewer passes)."""
+    cs = list(coeffs)
+    while len(cs) > 1 and cs[-1] == 0:
+        cs.pop()
+    acc = cs[-1]
+    for c in reversed(cs[:-1]):
+        acc = c + t * acc
+    return acc
+
+
 def _radial(r2: Any, k: tuple[float, ...]) -> tuple[Any, Any]:
     """(1 + k1 r2 + k2 r2^2 + k3 r2^3) / (1 + k4 r2 + k5 r2^2 + k6 r2^3) and its derivative in r2.
 
-    Plain arithmetic: works on floats, numpy arrays and torch tensors alike.
+    Plain arithmetic: works on floats, numpy arrays and torch tensors alike (a float where every term
+    it needs is 0). Without k4..k6 the quotient is the numerator alone.
     """
     k1, k2, k3, k4, k5, k6 = k
+    if k4 == 0 and k5 == 0 and k6 == 0:
+        return _horner(r2, (1, k1, k2, k3)), _horner(r2, (k1, 2 * k2, 3 * k3))
     num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
     dnum = k1 + r2 * (2 * k2 + r2 * 3 * k3)
     dden = k4 + r2 * (2 * k5 + r2 * 3 * k6)
     return num / den, (dnum * den - num * dden) / (den * den)
+
+
+def _radial_value(r2: Any, k: tuple[float, ...]) -> Any:
+    """R(r2) of ``_radial`` without its derivative."""
+    k1, k2, k3, k4, k5, k6 = k
+    if k4 == 0 and k5 == 0 and k6 == 0:
+        return _horner(r2, (1, k1, k2, k3))
+    return (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
 
 
 def _radial_limit(k: tuple[float, ...]) -> float:
@@ -283,8 +396,20 @@ def _radial_limit(k: tuple[float, ...]) -> float:
 
 def _distort(m: Array, k: tuple[float, ...], p: tuple[float, float]) -> Array:
     """Radial-tangential distortion of normalised points m (..., 2), exactly as cv2.projectPoints."""
-    xd, yd = _distort_xy(m[..., 0], m[..., 1], k, p)[:2]
+    xd, yd = _distort_plain(m[..., 0], m[..., 1], k, p)
     return _ops(m).stack((xd, yd))
+
+
+def _distort_plain(x: Array, y: Array, k: tuple[float, ...], p: tuple[float, float]) -> tuple[Array, Array]:
+    """(xd, yd) of ``_distort_xy`` without the Jacobian."""
+    p1, p2 = p
+    xx, yy = x * x, y * y
+    r2 = xx + yy
+    R = _radial_value(r2, k)
+    if p1 == 0 and p2 == 0:
+        return x * R, y * R
+    xy = x * y
+    return x * R + 2 * p1 * xy + p2 * (r2 + 2 * xx), y * R + p1 * (r2 + 2 * yy) + 2 * p2 * xy
 
 
 def _distort_xy(x: Array, y: Array, k: tuple[float, ...], p: tuple[float, float]) -> tuple[Array, ...]:
@@ -297,10 +422,164 @@ def _distort_xy(x: Array, y: Array, k: tuple[float, ...], p: tuple[float, float]
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
     R, dR = _radial(r2, k)
+    t = 2 * dR
+    if p1 == 0 and p2 == 0:
+        cross = xy * t
+        return x * R, y * R, R + xx * t, cross, cross, R + yy * t
     xd = x * R + 2 * p1 * xy + p2 * (r2 + 2 * xx)
     yd = y * R + p1 * (r2 + 2 * yy) + 2 * p2 * xy
-    cross = 2 * xy * dR + 2 * p1 * x + 2 * p2 * y
-    return xd, yd, R + 2 * xx * dR + 2 * p1 * y + 6 * p2 * x, cross, cross, R + 2 * yy * dR + 6 * p1 * y + 2 * p2 * x
+    cross = xy * t + 2 * p1 * x + 2 * p2 * y
+    return xd, yd, R + xx * t + 2 * p1 * y + 6 * p2 * x, cross, cross, R + yy * t + 6 * p1 * y + 2 * p2 * x
+
+
+def _rt_newton(x: Array, y: Array, gx: Array, gy: Array, k: tuple[float, ...], p: tuple[float, float],
+               iterations: int) -> tuple[Array, Array, Array, Array]:
+    """(x, y, last step x, last step y) after that many plain Newton iterations on _distort(x, y) = (gx, gy).
+
+    Convention: no safeguards (a singular Jacobian gives inf or NaN): the caller judges the result by
+    its re-projection error.
+    """
+    dx = dy = x * 0
+    for _ in range(iterations):
+        xd, yd, a, b, c, d = _distort_xy(x, y, k, p)
+        ex, ey = xd - gx, yd - gy
+        inv = 1 / (a * d - b * c)
+        dx = (d * ex - b * ey) * inv
+        dy = (a * ey - c * ex) * inv
+        x, y = x - dx, y - dy
+    return x, y, dx, dy
+
+
+def _rt_table(k: tuple[float, ...], p: tuple[float, float], r_limit: float, rd_image: float) -> tuple[_Table, float]:
+    """Start table of the radial-tangential undistortion (ratio r_u / r_d of the radial part alone, nodes
+    uniform in r_d^2) and the distorted radius beyond which no point of the monotonic disc lands.
+
+    Convention: the table reaches 2 rd_image (the image corners' distorted radius) or the distortion of
+    the monotonic radius, whichever is smaller; the bound is inf without a monotonic limit, else
+    g(r_limit) + 4 (|p1| + |p2|) r_limit^2 (the tangential terms are at most that long there).
+    """
+
+    def g(r: np.ndarray) -> np.ndarray:
+        return r * _radial_value(r * r, k)
+
+    def slope(r: np.ndarray) -> np.ndarray:
+        R, dR = _radial(r * r, k)
+        return R + 2 * r * r * dR
+
+    cap = max(2.0 * rd_image, 1e-6)
+    with np.errstate(all="ignore"):
+        if math.isfinite(r_limit) and float(g(np.array(r_limit))) <= cap:
+            x_top = r_limit
+            y_top = float(g(np.array(r_limit)))
+        else:
+            hi = min(cap, r_limit)
+            while float(g(np.array(hi))) < cap and hi < r_limit and hi < 1e12:
+                hi = min(2.0 * hi, r_limit)
+            lo = 0.0
+            for _ in range(100):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if float(g(np.array(mid))) < cap else (lo, mid)
+            x_top, y_top = hi, float(g(np.array(hi)))
+        bound = math.inf
+        if math.isfinite(r_limit):
+            bound = float(g(np.array(r_limit))) + 4 * (abs(p[0]) + abs(p[1])) * r_limit * r_limit
+    return _inverse_table(g, slope, x_top, y_top, squared=True), bound
+
+
+def _corner_radius(camera: Any) -> float:
+    """Largest normalised distance ((x - cx) / fx, (y - cy) / fy) of the image rectangle's corners."""
+    return max(
+        math.hypot((x - camera.cx) / camera.fx, (y - camera.cy) / camera.fy)
+        for x in (-0.5, camera.width - 0.5)
+        for y in (-0.5, camera.height - 0.5)
+    )
+
+
+def _rt_start(mdx: Array, mdy: Array, table: _Table) -> tuple[Array, Array]:
+    """Start of the radial-tangential undistortion: md scaled by the radial inverse's ratio r_u / r_d."""
+    q = _lookup(mdx * mdx + mdy * mdy, table)
+    return mdx * q, mdy * q
+
+
+def _rt_fast(camera: Any, mdx: Array, mdy: Array, start: Optional[tuple[Array, Array]]) -> tuple[Array, ...]:
+    """Fast path of the radial-tangential undistortion of md (OpenCV, Mei): (mx, my, last steps x, y)."""
+    if start is None:
+        sx, sy = _rt_start(mdx, mdy, camera._start_table[0])
+        return _rt_newton(sx, sy, mdx, mdy, camera._k, camera._p, _TABLE_ITERATIONS)
+    return _rt_newton(start[0], start[1], mdx, mdy, camera._k, camera._p, _GRID_ITERATIONS)
+
+
+def _rt_hopeless(camera: Any, mdx: Array, mdy: Array) -> Optional[Callable[[Array], Array]]:
+    """None, or hopeless(idx): True where the distorted point lies farther out than any point of the
+    monotonic disc distorts to (plus twice the tolerance): no valid solution exists there."""
+    bound = camera._start_table[1]
+    if not math.isfinite(bound):
+        return None
+    bound += 2 * _tolerance(mdx) / min(camera.fx, camera.fy)
+    bound2 = bound * bound
+    return lambda idx: mdx[idx] * mdx[idx] + mdy[idx] * mdy[idx] > bound2
+
+
+def _rt_solution(camera: Any, mdx: np.ndarray, mdy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted points m of flat float64 md (OpenCV, Mei) solved to convergence; md where none is found."""
+    k, p = camera._k, camera._p
+
+    def bad(mx: np.ndarray, my: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        xd, yd = _distort_plain(mx, my, k, p)
+        return ~(np.abs(xd - gx) + np.abs(yd - gy) <= 1e-12)
+
+    sx, sy = _rt_start(mdx, mdy, camera._start_table[0])
+    mx, my, _, _ = _rt_newton(sx, sy, mdx, mdy, k, p, _TABLE_ITERATIONS)
+    i = np.flatnonzero(bad(mx, my, mdx, mdy))
+    if i.size:
+        m = _undistort(np.stack((mdx[i], mdy[i]), axis=-1), k, p, camera._r_limit)
+        mx[i], my[i] = m[:, 0], m[:, 1]
+        j = i[bad(mx[i], my[i], mdx[i], mdy[i])]
+        mx[j], my[j] = mdx[j], mdy[j]
+    return mx, my
+
+
+def _rt_grid_starts(camera: Any) -> Optional[Callable[[int, int], tuple[np.ndarray, np.ndarray]]]:
+    """Fast-path starts of every pixel of the image (OpenCV, Mei): the undistorted points solved on a grid
+    of every ``_GRID_STEP``-th pixel (and the last row and column), bilinearly interpolated; None for
+    images too small to gain from it.
+
+    Convention: starts(r0, r1) gives the (x, y) starts of the pixels of rows r0..r1-1, row-major.
+    """
+    H, W, step = camera.height, camera.width, _GRID_STEP
+    if H < 2 * step or W < 2 * step:
+        return None
+    xc = np.unique(np.append(np.arange(0, W, step), W - 1)).astype(np.float64)
+    yc = np.unique(np.append(np.arange(0, H, step), H - 1)).astype(np.float64)
+    gx, gy = np.meshgrid(xc, yc)
+    mx, my = _rt_solution(camera, ((gx - camera.cx) / camera.fx).ravel(), ((gy - camera.cy) / camera.fy).ravel())
+    xs, ys = np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)
+    ix = np.minimum(np.searchsorted(xc, xs, side="right") - 1, len(xc) - 2)
+    tx = (xs - xc[ix]) / (xc[ix + 1] - xc[ix])
+    # along x for every coarse row once (values and differences to the next coarse row), along y per block
+    rows = []
+    for m in (mx.reshape(len(yc), len(xc)), my.reshape(len(yc), len(xc))):
+        h = m[:, ix] + tx * (m[:, ix + 1] - m[:, ix])
+        rows.append((h, np.diff(h, axis=0)))
+    iy = np.minimum(np.searchsorted(yc, ys, side="right") - 1, len(yc) - 2)
+    ty = ((ys - yc[iy]) / (yc[iy + 1] - yc[iy]))[:, None]
+
+    def starts(r0: int, r1: int) -> tuple[np.ndarray, np.ndarray]:
+        out = (np.empty((r1 - r0, W)), np.empty((r1 - r0, W)))
+        b = r0
+        while b < r1:
+            j = iy[b]
+            e = b + 1
+            while e < r1 and iy[e] == j:
+                e += 1
+            for (h, dh), o in zip(rows, out):
+                block = o[b - r0 : e - r0]
+                np.multiply(ty[b:e], dh[j], out=block)
+                block += h[j]
+            b = e
+        return out[0].ravel(), out[1].ravel()
+
+    return starts
 
 
 def _newton(
@@ -355,7 +634,7 @@ def _undistort(md: Array, k: tuple[float, ...], p: tuple[float, float], r_limit:
         x = x - xp.nan0(xp.where(usable, (d * ex - b * ey) / det, det * 0))
         y = y - xp.nan0(xp.where(usable, (a * ey - c * ex) / det, det * 0))
         if math.isfinite(r_limit):
-            shrink = r_limit / xp.clip(xp.hypot(x, y), lo=r_limit)
+            shrink = r_limit / xp.clip(xp.sqrt(x * x + y * y), lo=r_limit)
             x, y = x * shrink, y * shrink
         return x, y
 
@@ -367,14 +646,12 @@ def _undistort(md: Array, k: tuple[float, ...], p: tuple[float, float], r_limit:
 
 def _kb_theta_d(theta: Any, k: tuple[float, ...]) -> Any:
     """Kannala-Brandt theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)."""
-    t2 = theta * theta
-    return theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+    return theta * _horner(theta * theta, (1, k[0], k[1], k[2], k[3]))
 
 
 def _kb_slope(theta: Any, k: tuple[float, ...]) -> Any:
     """d theta_d / d theta."""
-    t2 = theta * theta
-    return 1 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
+    return _horner(theta * theta, (1, 3 * k[0], 5 * k[1], 7 * k[2], 9 * k[3]))
 
 
 # ------------------------------------------------------------------------------------------------ base class
@@ -432,11 +709,35 @@ class Camera:
     def _check_fold(self) -> None:
         """Refuse a camera whose distortion folds inside its image (OpenCV; see there)."""
 
-    def _project_points(self, X: Array) -> tuple[Array, Array]:
+    def _project_xyz(self, x: Array, y: Array, z: Array, angle: Array) -> tuple[Array, Array, Array]:
+        """(pixel x, pixel y, valid for the model) of points with components x, y, z (finite, norm > 0)
+        whose off-axis angle is angle; no max_angle."""
         raise NotImplementedError
 
-    def _unproject_pixels(self, xy: Array) -> tuple[Array, Array]:
+    def _unproject_uv(
+        self, u: Array, v: Array, start: Optional[tuple[Array, Array]] = None, robust: bool = False
+    ) -> tuple[Array, Array, Array, Array, Optional[Callable[[Array], Array]]]:
+        """(ray x, y, z, valid for the model, final) of finite pixels (u, v), before the re-projection check.
+
+        Convention: iterative models run their fast path, or with ``robust`` Newton iterations to
+        convergence from the distorted point; ``start`` replaces the fast path's start (whole-image grids).
+        ``final`` is None or final(idx) -> bool (len(idx),): True where the pixel idx, invalid after the fast
+        path, is proven to have no valid solution, so the robust solve is not tried there.
+        """
         raise NotImplementedError
+
+    def _project_points(self, X: Array) -> tuple[Array, Array]:
+        """Pixels (..., 2) and model validity of points X (..., 3) (finite, norm > 0); no max_angle."""
+        xp = _ops(X)
+        x, y, z = X[..., 0], X[..., 1], X[..., 2]
+        u, v, ok = self._project_xyz(x, y, z, xp.atan2(xp.sqrt(x * x + y * y), z))
+        return xp.stack((u, v)), ok
+
+    def _unproject_pixels(self, xy: Array) -> tuple[Array, Array]:
+        """Rays (..., 3) and model validity of finite pixels xy (..., 2) by the robust solve, before the
+        re-projection check (see ``_solve``)."""
+        x, y, z, ok, _ = self._unproject_uv(xy[..., 0], xy[..., 1], robust=True)
+        return _ops(xy).stack((x, y, z)), ok
 
     def _pinhole_params(self) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) of the on-axis pinhole camera."""
@@ -503,13 +804,24 @@ class Camera:
         xy, ok = _chunked(self._project_checked, t)
         return (back(xy), back(ok)) if return_valid else back(xy)
 
-    def _project_checked(self, X: Array) -> tuple[Array, Array]:
+    def _project_checked(self, X: Array) -> tuple[Any, Array]:
         xp = _ops(X)
-        n = xp.norm(X)
-        usable = xp.isfinite(n) & (n > 0)
-        X = _axis_rays_where(usable, X)
-        xy, ok = self._project_points(X)
-        return xp.nan0(xy), ok & usable & (_off_axis(X) <= self.max_angle)
+        x, y, z = X[:, 0], X[:, 1], X[:, 2]
+        s2 = x * x + y * y
+        n2 = s2 + z * z
+        usable = (n2 > 0) & (n2 < math.inf)
+        if not bool(usable.all()):  # unusable points (zero, inf, NaN) become +z
+            x, y, z, s2 = xp.where(usable, x, 0.0), xp.where(usable, y, 0.0), xp.where(usable, z, 1.0), xp.where(usable, s2, 0.0)
+        if xp is _NUMPY:
+            angle = np.arctan2(np.sqrt(s2), z)
+        else:  # the same values, the square root kept away from 0 (finite gradients on the axis)
+            off = s2 > 0
+            angle = xp.atan2(xp.where(off, xp.sqrt(xp.where(off, s2, 1.0)), 0.0), z)
+        u, v, ok = self._project_xyz(x, y, z, angle)
+        finite = xp.isfinite(u) & xp.isfinite(v)
+        if not bool(finite.all()):
+            u, v = xp.where(xp.isfinite(u), u, 0.0), xp.where(xp.isfinite(v), v, 0.0)
+        return (u, v), ok & usable & (angle <= self.max_angle)
 
     def unproject(self, xy: Array) -> tuple[Any, Any]:
         """Unit rays (..., 3) of pixels xy (..., 2), and valid (...,) bool.
@@ -520,26 +832,98 @@ class Camera:
         (float64) or 1e-3 px (float32). Invalid rays are (0, 0, 1).
         """
         t, back = _as_array(xy, "xy", 2)
-        rays, ok = _chunked(self._unproject_checked, t)
-        return back(rays), back(ok)
+        rays, ok = self._solve_flat(t.reshape(-1, 2), self.max_angle)
+        return back(rays.reshape(t.shape[:-1] + (3,))), back(ok.reshape(t.shape[:-1]))
 
-    def _unproject_checked(self, xy: Array) -> tuple[Array, Array]:
-        rays, ok = self._solve(xy)
-        ok = ok & (_off_axis(rays) <= self.max_angle)
-        return _axis_rays_where(ok, rays), ok
+    def _solve_flat(self, xy: Array, max_angle: Optional[float] = None) -> tuple[Array, ...]:
+        """(rays (n, 3), valid for the model (n,), off-axis angle (n,)) of pixels xy (..., 2), flattened; with
+        max_angle, (rays, valid) where valid also needs the angle within it.
+
+        Convention: the fast path by cache-sized chunks, then one robust pass over all the pixels it
+        leaves (see ``_solve_fast``); invalid rays are (0, 0, 1) (with angle 0).
+        """
+        xp = _ops(xy)
+        xy = xy.reshape(-1, 2)
+        *out, retry = _chunked(lambda a: self._solve_chunk(a, max_angle, fast=True), xy)
+        idx = xp.flatnonzero(retry)
+        if idx.shape[0]:
+            again = _chunked(lambda a: self._solve_chunk(a, max_angle, fast=False), xy[idx])
+            out = [xp.put(a, idx, b) for a, b in zip(out, again)]
+        return tuple(out)
+
+    def _solve_chunk(self, xy: Array, max_angle: Optional[float], fast: bool) -> tuple[Any, ...]:
+        """One chunk of ``_solve_flat``: the fast path (its outputs and retry) or the robust one."""
+        if fast:
+            x, y, z, ok, angle, retry = self._solve_fast(xy[:, 0], xy[:, 1])
+        else:
+            x, y, z, ok, angle = self._solve_robust(xy[:, 0], xy[:, 1])
+        if max_angle is None:
+            out: tuple[Any, ...] = ((x, y, z), ok, angle)
+        else:
+            within = angle <= max_angle  # invalid rays have angle 0
+            if not bool(within.all()):
+                xp = _ops(x)
+                ok = ok & within
+                x, y, z = xp.where(ok, x, 0.0), xp.where(ok, y, 0.0), xp.where(ok, z, 1.0)
+            out = ((x, y, z), ok)
+        return out + (retry,) if fast else out
 
     def _solve(self, xy: Array) -> tuple[Array, Array]:
-        """Rays and model validity of pixels xy (no max_angle): a Newton result must re-project."""
-        xp = _ops(xy)
-        finite = xp.all_last(xp.isfinite(xy))
-        xy = xp.where(finite[..., None], xy, xp.const(self.principal_point, xy))
-        rays, ok = self._unproject_pixels(xy)
-        ok = ok & finite & xp.all_last(xp.isfinite(rays))
-        rays = _axis_rays_where(ok, rays)
+        """Rays (..., 3) and model validity (no max_angle) of pixels xy (..., 2) (see ``_solve_flat``)."""
+        rays, ok, _ = self._solve_flat(xy)
+        return rays.reshape(xy.shape[:-1] + (3,)), ok.reshape(xy.shape[:-1])
+
+    def _solve_fast(
+        self, u: Array, v: Array, start: Optional[tuple[Array, Array]] = None
+    ) -> tuple[Array, Array, Array, Array, Array, Array]:
+        """(ray x, y, z, valid for the model, off-axis angle, retry) of pixels (u, v) (flat arrays) by the
+        fast path; no max_angle.
+
+        Convention: a distorted model's result must re-project to the pixel within the tolerance; the
+        fast path's result is kept where it re-projects within ``_STRICT`` of it (float64; float32: the
+        tolerance). retry marks the finite pixels it leaves that the model does not prove to have no valid
+        solution: ``_solve_robust`` (Newton to convergence from the distorted point, checked against the
+        tolerance) decides them. Invalid rays are (0, 0, 1) with angle 0.
+        """
+        xp = _ops(u)
+        finite = xp.isfinite(u) & xp.isfinite(v)
+        if not bool(finite.all()):
+            cx, cy = self.principal_point
+            u, v = xp.where(finite, u, cx), xp.where(finite, v, cy)
+        x, y, z, ok, final = self._unproject_uv(u, v, start)
+        tol = _tolerance(u)
+        x, y, z, ok, angle = self._verified(u, v, x, y, z, ok & finite, tol * _STRICT if xp.is_double(u) else tol)
+        retry = xp.falses(u)
         if self._iterative:
-            again, ok_again = self._project_points(rays)
-            ok = ok & ok_again & (xp.norm(again - xy) < _tolerance(xy))
-        return rays, ok
+            idx = xp.flatnonzero(finite & ~ok)
+            if final is not None and idx.shape[0]:
+                idx = idx[~final(idx)]
+            if idx.shape[0]:
+                retry = xp.put(retry, idx, xp.trues(idx))
+        return x, y, z, ok, angle, retry
+
+    def _solve_robust(self, u: Array, v: Array) -> tuple[Array, Array, Array, Array, Array]:
+        """(ray x, y, z, valid for the model, off-axis angle) of finite pixels (u, v) by the robust path."""
+        x, y, z, ok, _ = self._unproject_uv(u, v, robust=True)
+        return self._verified(u, v, x, y, z, ok, _tolerance(u))
+
+    def _verified(
+        self, u: Array, v: Array, x: Array, y: Array, z: Array, ok: Array, tol: float
+    ) -> tuple[Array, Array, Array, Array, Array]:
+        """(x, y, z, ok, angle) with ok also requiring finite rays that (iterative models) re-project to
+        (u, v) within tol and are valid for the model; rays (0, 0, 1) and angle 0 where not ok."""
+        xp = _ops(u)
+        angle = xp.atan2(xp.sqrt(x * x + y * y), z)
+        if self._iterative:
+            # NaN or inf anywhere fails the comparison: no separate finiteness test needed
+            pu, pv, valid = self._project_xyz(x, y, z, angle)
+            du, dv = pu - u, pv - v
+            ok = ok & valid & (xp.sqrt(du * du + dv * dv) < tol)
+        else:
+            ok = ok & xp.isfinite(x) & xp.isfinite(y) & xp.isfinite(z)
+        if bool(ok.all()):
+            return x, y, z, ok, angle
+        return xp.where(ok, x, 0.0), xp.where(ok, y, 0.0), xp.where(ok, z, 1.0), ok, xp.where(ok, angle, 0.0)
 
     def in_image(self, xy: Array) -> Any:
         """True where xy (..., 2) lies inside [-0.5, W - 0.5] x [-0.5, H - 0.5] (numpy or torch)."""
@@ -552,16 +936,18 @@ class Camera:
     def pixel_rays(self, *, dtype: torch.dtype = torch.float64, device: Any = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Unit rays (H, W, 3) of every pixel centre and valid (H, W) (= ``valid_mask``), torch.
 
-        Convention: pixel (column i, row j) at (i, j); rays invalid for the model are (0, 0, 1); the
-        rays of pixels outside ``mask`` are kept, their valid is False.
+        Convention: pixel (column i, row j) at (i, j); rays invalid for the model or beyond max_angle are
+        (0, 0, 1); the rays of pixels outside ``mask`` are kept, their valid is False. Computed once per
+        camera in float64 (shared with ``valid_mask``), then cast to dtype (a float dtype; float32 for
+        others) on device.
         """
-        ys = torch.arange(self.height, dtype=dtype, device=device)
-        xs = torch.arange(self.width, dtype=dtype, device=device)
-        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-        rays, ok = self.unproject(torch.stack((gx, gy), dim=-1))
-        if self.mask is not None:
-            ok = ok & torch.from_numpy(np.array(self.mask)).to(ok.device)
-        return rays, ok
+        rays, ok = self._pixel_geometry()
+        out = np.array(rays)
+        out[~ok] = (0.0, 0.0, 1.0)
+        valid = ok if self.mask is None else ok & self.mask
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            dtype = torch.float32
+        return torch.from_numpy(out).to(device=device, dtype=dtype), torch.from_numpy(valid).to(device=device)
 
     @cached_property
     def _geometry_cell(self) -> dict[str, Any]:
@@ -571,13 +957,49 @@ class Camera:
     @property
     def _model_geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rays (H, W, 3), model-valid (H, W), off-axis angle (H, W)) of every pixel centre, float64,
-        before max_angle and mask."""
+        before max_angle and mask; read-only."""
         cell = self._geometry_cell
         if "geometry" not in cell:
-            ys, xs = np.meshgrid(np.arange(self.height, dtype=np.float64), np.arange(self.width, dtype=np.float64), indexing="ij")
-            rays, ok = _chunked(self._solve, np.stack((xs, ys), axis=-1))
-            cell["geometry"] = (rays, ok, _off_axis(rays))
+            cell["geometry"] = self._grid_geometry()
         return cell["geometry"]
+
+    def _grid_geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``_model_geometry`` computed: blocks of whole rows (about a cache-sized chunk each), each pixel
+        by ``_solve_fast`` (a distorted model started from its coarse-grid solution), then one robust pass
+        over the pixels it leaves."""
+        H, W = self.height, self.width
+        rays = np.empty((H, W, 3))
+        ok = np.empty((H, W), dtype=bool)
+        angle = np.empty((H, W))
+        retry = np.empty((H, W), dtype=bool)
+        rows = max(1, min(H, _CPU_CHUNK // W))
+        us = np.tile(np.arange(W, dtype=np.float64), rows)
+        vs = np.repeat(np.arange(rows, dtype=np.float64), W)
+        with np.errstate(all="ignore"):
+            starts = self._grid_starts() if self._iterative else None
+            for r0 in range(0, H, rows):
+                r1 = min(H, r0 + rows)
+                n = (r1 - r0) * W
+                x, y, z, k, a, again = self._solve_fast(us[:n], vs[:n] + r0, None if starts is None else starts(r0, r1))
+                block = (r1 - r0, W)
+                for c, comp in enumerate((x, y, z)):
+                    rays[r0:r1, :, c] = comp.reshape(block)
+                ok[r0:r1] = k.reshape(block)
+                angle[r0:r1] = a.reshape(block)
+                retry[r0:r1] = again.reshape(block)
+        idx = np.flatnonzero(retry)
+        if idx.size:
+            rows_, cols = np.divmod(idx, W)
+            pixels = np.stack((cols, rows_), axis=-1).astype(np.float64)
+            r, k, a = _chunked(lambda xy: self._solve_chunk(xy, None, fast=False), pixels)
+            rays.reshape(-1, 3)[idx], ok.reshape(-1)[idx], angle.reshape(-1)[idx] = r, k, a
+        for arr in (rays, ok, angle):
+            arr.flags.writeable = False
+        return rays, ok, angle
+
+    def _grid_starts(self) -> Optional[Callable[[int, int], tuple[np.ndarray, np.ndarray]]]:
+        """None, or starts(r0, r1) -> fast-path start (flat arrays) of the pixels of rows r0..r1-1."""
+        return None
 
     def _pixel_geometry(self) -> tuple[np.ndarray, np.ndarray]:
         """(rays (H, W, 3) float64, valid (H, W) for the model and max_angle) of every pixel centre."""
@@ -755,10 +1177,8 @@ class Pinhole(Camera):
     def is_pinhole(self) -> bool:
         return True
 
-    def _project_points(self, X: Array) -> tuple[Array, Array]:
-        Z = X[..., 2]
-        m = X[..., :2] / Z[..., None]
-        return self._to_pixels(m), Z > 0
+    def _project_xyz(self, x: Array, y: Array, z: Array, angle: Array) -> tuple[Array, Array, Array]:
+        return self.fx * (x / z) + self.cx, self.fy * (y / z) + self.cy, z > 0
 
     def _to_pixels(self, m: Array) -> Array:
         return _ops(m).stack((self.fx * m[..., 0] + self.cx, self.fy * m[..., 1] + self.cy))
@@ -766,8 +1186,11 @@ class Pinhole(Camera):
     def _from_pixels(self, xy: Array) -> Array:
         return _ops(xy).stack(((xy[..., 0] - self.cx) / self.fx, (xy[..., 1] - self.cy) / self.fy))
 
-    def _unproject_pixels(self, xy: Array) -> tuple[Array, Array]:
-        return _homogeneous_rays(self._from_pixels(xy)), _ops(xy).trues(xy[..., 0])
+    def _unproject_uv(
+        self, u: Array, v: Array, start: Optional[tuple[Array, Array]] = None, robust: bool = False
+    ) -> tuple[Array, Array, Array, Array, None]:
+        x, y, z = _homogeneous((u - self.cx) / self.fx, (v - self.cy) / self.fy)
+        return x, y, z, _ops(u).trues(u), None
 
 
 @dataclass(frozen=True, eq=False)
@@ -838,7 +1261,7 @@ class OpenCV(Camera):
             rows, cols = np.nonzero(self.mask)
         else:
             rows, cols = _border_pixels(self.height, self.width)
-        _, ok = _chunked(self._solve, np.stack((cols, rows), axis=-1).astype(np.float64))
+        _, ok = self._solve(np.stack((cols, rows), axis=-1).astype(np.float64))
         if not bool(ok.all()):
             raise ValueError(
                 f"OpenCV distortion (k1..k6={self._k}) folds at {math.degrees(self.fold_angle):.2f} deg off axis, inside "
@@ -846,15 +1269,41 @@ class OpenCV(Camera):
                 "excludes the pixels beyond it"
             )
 
-    def _project_points(self, X: Array) -> tuple[Array, Array]:
-        Z = X[..., 2]
-        m = X[..., :2] / Z[..., None]
-        ok = (Z > 0) & (_ops(X).norm(m) <= self._r_limit)
-        return self._to_pixels(_distort(m, self._k, self._p)), ok
+    @cached_property
+    def _start_table(self) -> tuple[_Table, float]:
+        """Start table of the undistortion and the distorted radius no valid pixel exceeds (``_rt_table``)."""
+        return _rt_table(self._k, self._p, self._r_limit, _corner_radius(self))
 
-    def _unproject_pixels(self, xy: Array) -> tuple[Array, Array]:
-        m = _undistort(self._from_pixels(xy), self._k, self._p, self._r_limit)
-        return _homogeneous_rays(m), _ops(m).norm(m) <= self._r_limit
+    def _project_xyz(self, x: Array, y: Array, z: Array, angle: Array) -> tuple[Array, Array, Array]:
+        mx, my = x / z, y / z
+        ok = z > 0
+        if math.isfinite(self._r_limit):
+            ok = ok & (_ops(x).sqrt(mx * mx + my * my) <= self._r_limit)
+        xd, yd = _distort_plain(mx, my, self._k, self._p)
+        return self.fx * xd + self.cx, self.fy * yd + self.cy, ok
+
+    def _unproject_uv(
+        self, u: Array, v: Array, start: Optional[tuple[Array, Array]] = None, robust: bool = False
+    ) -> tuple[Array, Array, Array, Array, Optional[Callable[[Array], Array]]]:
+        xp = _ops(u)
+        mdx, mdy = (u - self.cx) / self.fx, (v - self.cy) / self.fy
+        final = None
+        if self.is_pinhole:
+            mx, my = mdx, mdy
+        elif robust:
+            m = _undistort(xp.stack((mdx, mdy)), self._k, self._p, self._r_limit)
+            mx, my = m[..., 0], m[..., 1]
+        else:
+            mx, my, _, _ = _rt_fast(self, mdx, mdy, start)
+            final = _rt_hopeless(self, mdx, mdy)
+        ok = xp.trues(u)
+        if math.isfinite(self._r_limit):
+            ok = xp.sqrt(mx * mx + my * my) <= self._r_limit
+        x, y, z = _homogeneous(mx, my)
+        return x, y, z, ok, final
+
+    def _grid_starts(self) -> Optional[Callable[[int, int], tuple[np.ndarray, np.ndarray]]]:
+        return None if self.is_pinhole else _rt_grid_starts(self)
 
     def _flipped_params(self) -> dict[str, float]:
         return {"cx": self.width - 1 - self.cx, "p2": -self.p2}
@@ -904,33 +1353,53 @@ class Fisheye(Camera):
     def _default_max_angle(self) -> float:
         return self.fold_angle
 
-    def _project_points(self, X: Array) -> tuple[Array, Array]:
-        xp = _ops(X)
-        r2 = X[..., 0] * X[..., 0] + X[..., 1] * X[..., 1]
+    @cached_property
+    def _theta_table(self) -> _Table:
+        """Start table of theta(theta_d) over [0, theta_d(fold_angle)]."""
+        k = self._k
+        return _inverse_table(lambda t: _kb_theta_d(t, k), lambda t: _kb_slope(t, k), self.fold_angle,
+                              self._theta_d_max, squared=False)
+
+    @cached_property
+    def _theta_d_max(self) -> float:
+        """theta_d at the fold angle: no valid pixel is farther (normalised) from the principal point."""
+        return float(_kb_theta_d(self.fold_angle, self._k))
+
+    def _project_xyz(self, x: Array, y: Array, z: Array, angle: Array) -> tuple[Array, Array, Array]:
+        xp = _ops(x)
+        r2 = x * x + y * y
         off = r2 > 0
-        r = xp.sqrt(xp.where(off, r2, r2 * 0 + 1))
-        theta = xp.atan2(xp.where(off, r, r * 0), X[..., 2])
-        # on the axis theta_d / r tends to 1 / Z (finite values and gradients there)
-        scale = xp.where(off, _kb_theta_d(theta, self._k) / r, 1 / X[..., 2])
-        return self._to_pixels(X[..., :2] * scale[..., None]), theta <= self.fold_angle
+        r = xp.sqrt(xp.where(off, r2, 1.0))
+        # theta is the off-axis angle; on the axis theta_d / r tends to 1 / Z (finite values and gradients there)
+        scale = xp.where(off, _kb_theta_d(angle, self._k) / r, 1 / z)
+        return self.fx * (x * scale) + self.cx, self.fy * (y * scale) + self.cy, angle <= self.fold_angle
 
-    def _unproject_pixels(self, xy: Array) -> tuple[Array, Array]:
-        xp = _ops(xy)
-        md = self._from_pixels(xy)
-        theta_d = xp.norm(md)
+    def _unproject_uv(
+        self, u: Array, v: Array, start: Optional[tuple[Array, Array]] = None, robust: bool = False
+    ) -> tuple[Array, Array, Array, Array, Optional[Callable[[Array], Array]]]:
+        xp = _ops(u)
+        mdx, mdy = (u - self.cx) / self.fx, (v - self.cy) / self.fy
+        theta_d = xp.sqrt(mdx * mdx + mdy * mdy)
         k, limit = self._k, self.fold_angle
+        final = None
+        if robust:
 
-        def step(theta: tuple[Array, ...], goal: tuple[Array, ...]) -> tuple[Array, ...]:
-            (t,) = theta
-            delta = xp.nan0((_kb_theta_d(t, k) - goal[0]) / _kb_slope(t, k))
-            return (xp.clip(t - delta, lo=0.0, hi=limit),)
+            def step(theta: tuple[Array, ...], goal: tuple[Array, ...]) -> tuple[Array, ...]:
+                (t,) = theta
+                delta = xp.nan0((_kb_theta_d(t, k) - goal[0]) / _kb_slope(t, k))
+                return (xp.clip(t - delta, lo=0.0, hi=limit),)
 
-        flat = theta_d.reshape(-1)
-        (theta,) = _newton(step, (xp.clip(flat, hi=limit),), (flat,))
-        theta = theta.reshape(theta_d.shape)
-        direction = md / xp.where(theta_d > 0, theta_d, theta_d * 0 + 1)[..., None]
-        rays = xp.cat((direction * xp.sin(theta)[..., None], xp.cos(theta)[..., None]))
-        return rays, theta <= limit
+            (theta,) = _newton(step, (xp.clip(theta_d, hi=limit),), (theta_d,))
+        else:
+            theta = _lookup(theta_d, self._theta_table)
+            for _ in range(_KB_ITERATIONS):
+                theta = xp.clip(theta - (_kb_theta_d(theta, k) - theta_d) / _kb_slope(theta, k), lo=0.0, hi=limit)
+            # beyond theta_d(fold) by more than the tolerance no ray re-projects to the pixel
+            beyond = self._theta_d_max + 2 * _tolerance(u) / min(self.fx, self.fy)
+            final = lambda idx: theta_d[idx] > beyond  # noqa: E731
+        den = xp.where(theta_d > 0, theta_d, 1.0)
+        s = xp.sin(theta)
+        return mdx / den * s, mdy / den * s, xp.cos(theta), theta <= limit, final
 
 
 @dataclass(frozen=True, eq=False)
@@ -1004,21 +1473,51 @@ class Mei(Camera):
     def _pinhole_params(self) -> tuple[float, float, float, float]:
         return self.fx / (1 + self.xi), self.fy / (1 + self.xi), self.cx, self.cy
 
-    def _project_points(self, X: Array) -> tuple[Array, Array]:
-        denominator = X[..., 2] + self.xi * _ops(X).norm(X)
-        m = X[..., :2] / denominator[..., None]
-        ok = (denominator > 0) & (_off_axis(X) <= self.fold_angle)
-        return self._to_pixels(_distort(m, self._k, self._p)), ok
+    @cached_property
+    def _start_table(self) -> tuple[_Table, float]:
+        """Start table of the undistortion and the distorted radius no valid pixel exceeds (``_rt_table``)."""
+        return _rt_table(self._k, self._p, self._r_limit, _corner_radius(self))
 
-    def _unproject_pixels(self, xy: Array) -> tuple[Array, Array]:
-        xp = _ops(xy)
-        m = _undistort(self._from_pixels(xy), self._k, self._p, self._r_limit)
-        r2 = m[..., 0] * m[..., 0] + m[..., 1] * m[..., 1]
-        discriminant = 1 + (1 - self.xi * self.xi) * r2
+    def _project_xyz(self, x: Array, y: Array, z: Array, angle: Array) -> tuple[Array, Array, Array]:
+        denominator = z + self.xi * _ops(x).sqrt(x * x + y * y + z * z)
+        ok = (denominator > 0) & (angle <= self.fold_angle)
+        xd, yd = _distort_plain(x / denominator, y / denominator, self._k, self._p)
+        return self.fx * xd + self.cx, self.fy * yd + self.cy, ok
+
+    def _unproject_uv(
+        self, u: Array, v: Array, start: Optional[tuple[Array, Array]] = None, robust: bool = False
+    ) -> tuple[Array, Array, Array, Array, Optional[Callable[[Array], Array]]]:
+        # the fold (off-axis angle <= fold_angle) is checked by the re-projection (``_project_xyz``)
+        xp = _ops(u)
+        mdx, mdy = (u - self.cx) / self.fx, (v - self.cy) / self.fy
+        xi2 = self.xi * self.xi
+        final = None
+        if robust:
+            m = _undistort(xp.stack((mdx, mdy)), self._k, self._p, self._r_limit)
+            mx, my = m[..., 0], m[..., 1]
+        else:
+            mx, my, dx, dy = _rt_fast(self, mdx, mdy, start)
+            hopeless = _rt_hopeless(self, mdx, mdy)
+            settled = _SETTLED[0] if xp.is_double(u) else _SETTLED[1]
+            r_limit2 = self._r_limit * self._r_limit
+
+            def final(idx: Array) -> Array:
+                # a settled solution inside the monotonic disc is the only one there: no ray if 1 + (1 - xi^2) r^2 < 0
+                # (by a margin: the robust solve decides the pixels at the fold itself)
+                x, y, sx, sy = mx[idx], my[idx], dx[idx], dy[idx]
+                r2 = x * x + y * y
+                out = (sx * sx + sy * sy <= settled * settled * xp.clip(r2, lo=1.0)) & (1 + (1 - xi2) * r2 < -1e-9)
+                if math.isfinite(r_limit2):
+                    out = out & (r2 <= r_limit2)
+                return out if hopeless is None else out | hopeless(idx)
+
+        r2 = mx * mx + my * my
+        discriminant = 1 + (1 - xi2) * r2
         lam = (self.xi + xp.sqrt(xp.clip(discriminant, lo=0.0))) / (1 + r2)
-        rays = xp.cat((m * lam[..., None], (lam - self.xi)[..., None]))
-        ok = (discriminant >= 0) & (_off_axis(rays) <= self.fold_angle)
-        return rays, ok
+        return lam * mx, lam * my, lam - self.xi, discriminant >= 0, final
+
+    def _grid_starts(self) -> Optional[Callable[[int, int], tuple[np.ndarray, np.ndarray]]]:
+        return _rt_grid_starts(self)
 
 
 @dataclass(frozen=True, eq=False)
@@ -1072,22 +1571,24 @@ class Equirectangular(Camera):
         fy = self.height / (self.lat_max - self.lat_min)
         return fx, fy, fx * (lon0 - self.lon_min) - 0.5, fy * self.lat_max - 0.5
 
-    def _project_points(self, X: Array) -> tuple[Array, Array]:
-        xp = _ops(X)
-        lon = xp.atan2(X[..., 0], X[..., 2])
+    def _project_xyz(self, x: Array, y: Array, z: Array, angle: Array) -> tuple[Array, Array, Array]:
+        xp = _ops(x)
+        lon = xp.atan2(x, z)
         lon = self._lon_centre + xp.remainder(lon - self._lon_centre + math.pi, 2 * math.pi) - math.pi
-        lat = xp.atan2(-X[..., 1], xp.hypot(X[..., 0], X[..., 2]))
-        x = (lon - self.lon_min) / (self.lon_max - self.lon_min) * self.width - 0.5
-        y = (self.lat_max - lat) / (self.lat_max - self.lat_min) * self.height - 0.5
-        return xp.stack((x, y)), xp.trues(x)
+        lat = xp.atan2(-y, xp.sqrt(x * x + z * z))
+        u = (lon - self.lon_min) / (self.lon_max - self.lon_min) * self.width - 0.5
+        v = (self.lat_max - lat) / (self.lat_max - self.lat_min) * self.height - 0.5
+        return u, v, xp.trues(u)
 
-    def _unproject_pixels(self, xy: Array) -> tuple[Array, Array]:
-        xp = _ops(xy)
-        lon = self.lon_min + (xy[..., 0] + 0.5) / self.width * (self.lon_max - self.lon_min)
-        lat = self.lat_max - (xy[..., 1] + 0.5) / self.height * (self.lat_max - self.lat_min)
+    def _unproject_uv(
+        self, u: Array, v: Array, start: Optional[tuple[Array, Array]] = None, robust: bool = False
+    ) -> tuple[Array, Array, Array, Array, None]:
+        xp = _ops(u)
+        lon = self.lon_min + (u + 0.5) / self.width * (self.lon_max - self.lon_min)
+        lat = self.lat_max - (v + 0.5) / self.height * (self.lat_max - self.lat_min)
         ok = (abs(lat) <= math.pi / 2) & (abs(lon - self._lon_centre) <= math.pi)
         c = xp.cos(lat)
-        return xp.stack((c * xp.sin(lon), -xp.sin(lat), c * xp.cos(lon))), ok
+        return c * xp.sin(lon), -xp.sin(lat), c * xp.cos(lon), ok, None
 
     def _scaled_params(self, sx: float, sy: float) -> dict[str, float]:
         return {}

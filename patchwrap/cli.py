@@ -1,22 +1,29 @@
 """The ``patchwrap`` command.
 
-``patchwrap predict IMAGE... --model module:factory [--adapter NAME] (--K ... | --calib FILE | --manifest FILE)`` runs a
-depth model patch by patch on images, folders of images or the images of a data manifest (one K per image);
-``patchwrap predict --demo`` on a generated scene with exact depth; ``patchwrap eval DATA`` compares full / crop /
-warp on a data set; ``patchwrap demo`` runs the bundled street-world model; ``patchwrap finetune CONFIG.yaml
-[--resume]`` fine-tunes a model on warped patches; ``patchwrap adapters`` lists the registered adapters.
+``patchwrap predict IMAGE... --model module:factory [--adapter NAME] (--K ... | --calib FILE | --camera FILE |
+--colmap cameras.txt:ID | --manifest FILE)`` runs a depth model patch by patch on images, folders of images or the
+images of a data manifest (one camera per image); ``patchwrap predict --demo`` on a generated scene with exact depth;
+``patchwrap eval DATA`` compares full / crop / warp / undistort on a data set; ``patchwrap demo [--camera fisheye]``
+runs the bundled street-world model; ``patchwrap finetune CONFIG.yaml [--resume]`` fine-tunes a model on warped
+patches; ``patchwrap adapters`` lists the registered adapters.
 
-Which images and which K (``predict``): ``--manifest FILE`` (or a folder given as input that holds a
-``manifest.json``) predicts exactly the manifest's images, each with its own K (``patchwrap.manifest``: pinhole
-cameras only for now). Otherwise a folder's images are its picture files (single-channel 16-bit PNGs, depth
-maps, are skipped with a notice; ``--glob`` chooses files), and the camera is ``--K`` (one K for every image) or
-``--calib`` (a KITTI file, camera ``--camera``, or a JSON manifest looked up per image). ``--K`` wins over a
-manifest's K. ``summary.json`` records the K of each image.
+Which images and which camera (``predict``): ``--manifest FILE`` (or a folder given as input that holds a
+``manifest.json``) predicts exactly the manifest's images, each with its own camera (``K``, or a ``camera`` block of
+any model with its ``valid_mask``: the entry's ``source_camera``). Otherwise a folder's images are its picture files
+(single-channel 16-bit PNGs, depth maps, are skipped with a notice; ``--glob`` chooses files), and the camera is one
+of ``--K`` (one pinhole K for every image), ``--calib`` (a KITTI file, camera ``--camera NN``, or a JSON manifest
+looked up per image), ``--camera FILE`` (``patchwrap.camera_files.read_camera_file``: a patchwrap camera dict in
+JSON/YAML, an OpenCV/ROS calibration, a KITTI-360 ``image_0x.yaml`` or a COLMAP ``cameras.txt`` with one camera) or
+``--colmap cameras.txt:ID``; these four are exclusive. A camera file beside an image, ``<stem>.camera.json`` or
+``<stem>.camera.yaml`` / ``.yml`` (any form ``--camera`` reads), is that image's camera and overrides the one of the
+command line. The command line's camera wins over a manifest's. A camera read from a file must have its image's size.
+``summary.json`` records the camera and the depth kind (``z`` or ``distance`` along the ray) of each image.
 
-Errors in the command's own arguments (``UsageError``: a bad ``--K``, ``--calib`` or manifest, a missing or
-unreadable image, a ``--model`` that does not import, bad ``--methods`` / ``--checkpoint`` / ``--constraints``,
-an ``--out`` holding another evaluation, a fine-tuning config error) print ``patchwrap: error: ...`` and
-exit with status 2; any other exception (a model's own error, a library bug) propagates with its traceback.
+Errors in the command's own arguments (``UsageError``: a bad ``--K``, ``--calib``, ``--camera``, ``--colmap``,
+camera file or manifest, a camera of another image size, a missing or unreadable image, a ``--model`` that does not
+import, bad ``--methods`` / ``--checkpoint`` / ``--constraints``, an ``--out`` holding another evaluation, a
+fine-tuning config error) print ``patchwrap: error: ...`` on one line and exit with status 2; any other exception
+(a model's own error, a library bug) propagates with its traceback.
 
 ``patchwrap --help`` imports neither torch nor numpy from this module: they are bound on first use
 (``_load_heavy``), or at import when the package has already imported torch.
@@ -27,6 +34,7 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
+import math
 import os
 import re
 import sys
@@ -40,6 +48,7 @@ if TYPE_CHECKING:  # bound at run time by _load_heavy
     import torch
 
     from .camera import Intrinsics, read_kitti_calibration
+    from .cameras import Camera, Pinhole
     from .constraints import InputConstraints
     from .io import write_depth_png, write_image, write_json, write_npy
     from .manifest import ManifestEntry
@@ -51,6 +60,14 @@ __all__ = ["main", "load_factory", "read_calibration", "UsageError", "MissingInp
 DEMO_SIZE = (375, 1242)
 DEMO_HFOV_DEG = 100.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+#: A camera file beside an image: ``<stem>.camera.json`` (or .yaml / .yml) is the camera of ``<stem>.<ext>``.
+CAMERA_SIDECAR_SUFFIXES = (".camera.json", ".camera.yaml", ".camera.yml")
+#: ``--undistort-fov`` default: ``patchwrap.fov.DEFAULT_UNDISTORT_FOV`` (not imported here: it would import torch).
+UNDISTORT_FOV_DEG = 120.0
+DEMO_CAMERAS = ("pinhole", "fisheye", "panorama")
+DEPTH_KIND_WORDS = {"z": "z-depth", "distance": "distance along each ray"}
+#: ``--padding`` default of non-pinhole cameras: ``patchwrap.fov.DEFAULT_FOV_PADDING`` (shown in the help only).
+FOV_PADDING = 0.25
 DESCRIPTION = ("patchwrap: camera-consistent patch-based inference for monocular metric depth models. "
                "Run a depth model patch by patch on images (predict), score full / crop / warp on a data set (eval), "
                "run the bundled demo (demo), fine-tune on warped patches (finetune), or list the adapters (adapters).")
@@ -65,6 +82,8 @@ def _load_heavy() -> None:
 
     from .camera import Intrinsics as _Intrinsics
     from .camera import read_kitti_calibration as _read_kitti_calibration
+    from .cameras import Camera as _Camera
+    from .cameras import Pinhole as _Pinhole
     from .constraints import InputConstraints as _InputConstraints
     from .io import write_depth_png as _write_depth_png
     from .io import write_image as _write_image
@@ -75,7 +94,7 @@ def _load_heavy() -> None:
     from .wrapper import PatchWrapper as _PatchWrapper
 
     globals().update(np=numpy, torch=_torch, Intrinsics=_Intrinsics, read_kitti_calibration=_read_kitti_calibration,
-                     InputConstraints=_InputConstraints,
+                     Camera=_Camera, Pinhole=_Pinhole, InputConstraints=_InputConstraints,
                      write_depth_png=_write_depth_png, write_image=_write_image, write_json=_write_json,
                      write_npy=_write_npy, check_layout_options=_check_layout_options,
                      check_intrinsics_fit=_check_intrinsics_fit, PatchWrapper=_PatchWrapper)
@@ -172,6 +191,27 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _parse_down(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values) or not any(values):
+        raise argparse.ArgumentTypeError(f"--down must be X,Y,Z: a finite non-zero gravity direction in the camera "
+                                         f"frame (x right, y down, z forward), got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def _parse_fov(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 1.0 <= value < 179.0:
+        raise argparse.ArgumentTypeError(f"--undistort-fov must be degrees in [1, 179), got {text!r}")
+    return value
+
+
 def _parse_device(text: str) -> str:
     _load_heavy()
     try:
@@ -198,7 +238,7 @@ def _parse_K(text: str) -> np.ndarray:
 
 
 _NUMBER_LIST = re.compile(r"^-\s*[\d.][\d.eE+-]*(\s*,\s*-?\s*[\d.][\d.eE+-]*)*$")
-_VALUE_OPTIONS_WITH_NUMBERS = ("--K",)
+_VALUE_OPTIONS_WITH_NUMBERS = ("--K", "--down")
 
 
 def _join_negative_values(argv: Sequence[str]) -> list[str]:
@@ -326,13 +366,14 @@ def _image_files(inputs: Sequence[Path], pattern: Optional[str] = None) -> list[
     skipped: list[Path] = []
     for item in inputs:
         if item.is_dir():
-            if pattern is not None:  # the user chose: no filter
-                files += sorted(p for p in item.glob(pattern) if p.is_file())
+            if pattern is not None:  # the user chose: no filter (but the camera files beside the images)
+                files += sorted(p for p in item.glob(pattern) if p.is_file() and not _is_sidecar(p))
                 continue
             for p in sorted(q for q in item.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES):
                 (skipped if _is_depth_map(p) else files).append(p)
         elif item.is_file():
-            files.append(item)
+            if not _is_sidecar(item):  # a shell glob (frames/*) names the camera files too: they are cameras
+                files.append(item)
         else:
             raise MissingInputError(f"no image or folder {item}")
     if skipped:
@@ -345,13 +386,26 @@ def _image_files(inputs: Sequence[Path], pattern: Optional[str] = None) -> list[
     return files
 
 
-def _read_rgb(path: Path) -> np.ndarray:
+def _is_sidecar(path: Path) -> bool:
+    """A camera file beside an image (``<stem>.camera.json``, ...), never an image itself."""
+    return path.name.lower().endswith(CAMERA_SIDECAR_SUFFIXES)
+
+
+def _read_image(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(what the model gets, uint8 RGB for the figure): a 16-bit colour image keeps its precision, as float32
+    RGB in [0, 1]; an 8-bit one is uint8 RGB for both."""
     import cv2
 
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     if bgr is None:
         raise UsageError(f"cannot read image {path}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if rgb.dtype == np.uint8:
+        return rgb, rgb
+    if rgb.dtype == np.uint16:
+        return rgb.astype(np.float32) / 65535.0, (rgb >> 8).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)  # as 8 bits, as OpenCV converts
+    return rgb, rgb
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -390,66 +444,98 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"patchwrap {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p = sub.add_parser("predict", help="predict metric depth of images patch by patch", formatter_class=_Formatter,
-                       description="Predict metric depth patch by patch. Images: files, folders (their photos; "
-                                   "single-channel 16-bit PNGs are skipped as depth maps), or a manifest's images "
-                                   "(--manifest, or a folder holding manifest.json). Camera: a manifest's K per "
-                                   "image, else --K or --calib; --K overrides a manifest's K. summary.json records "
-                                   "the K used for each image.")
+                       description="Predict metric depth patch by patch, for a pinhole or any other camera (fisheye, "
+                                   "MEI, distorted, panoramas). Images: files, folders (their photos; single-channel "
+                                   "16-bit PNGs are skipped as depth maps), or a manifest's images (--manifest, or a "
+                                   "folder holding manifest.json). Camera: a manifest's camera per image, else one "
+                                   "of --K, --calib, --camera FILE or --colmap FILE:ID for every image; a camera "
+                                   "file beside an image, <stem>.camera.json or <stem>.camera.yaml (any form "
+                                   "--camera reads), is that image's camera and wins over the command line's; the "
+                                   "command line's wins over a manifest's. A camera read from a file must have its "
+                                   "image's size. summary.json records the camera and the depth kind of each image.")
     p.add_argument("images", nargs="*", type=Path,
                    help="image files or folders of images (a folder holding manifest.json: exactly its images, "
-                        "each with its K)")
+                        "each with its camera); 16-bit colour PNGs keep their 16 bits")
     p.add_argument("--demo", action="store_true",
                    help=f"use a generated {DEMO_SIZE[0]}x{DEMO_SIZE[1]}, {DEMO_HFOV_DEG:.0f}-degree analytic scene "
-                        "with exact depth (see patchwrap.synthetic)")
+                        "with exact depth (see patchwrap.synthetic), or that scene seen by --K / --camera / --colmap")
     p.add_argument("--model", required=True, help=MODEL_HELP)
     p.add_argument("--adapter", default=None, help="registered adapter name (see: patchwrap adapters); "
                                                    "default: the model is called as it is")
     p.add_argument("--checkpoint", type=Path, default=None, help="local checkpoint file loaded by the adapter")
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--K", type=_parse_K, metavar="FX,FY,CX,CY",
-                     help="one K for every image: fx,fy,cx,cy, or 9 values of the 3x3 matrix (negative values are "
-                          "accepted: --K -721.5,... or --K=-721.5,...)")
+                     help="one pinhole K for every image: fx,fy,cx,cy, or 9 values of the 3x3 matrix (negative "
+                          "values are accepted: --K -721.5,... or --K=-721.5,...)")
     cam.add_argument("--calib", type=Path, metavar="FILE",
-                     help="KITTI calibration (calib_cam_to_cam.txt P_rect_NN or object P<N>; camera from --camera), "
-                          "JSON with 'K', or a JSON manifest (each image's K looked up by its path; images it does "
-                          "not list get its K only when all its entries share one)")
+                     help="KITTI calibration (calib_cam_to_cam.txt P_rect_NN or object P<N>; camera from --camera NN, "
+                          "default 02), JSON with 'K', or a JSON manifest (each image's camera looked up by its path; "
+                          "images it does not list get its K only when all its entries share one)")
+    p.add_argument("--camera", metavar="FILE", default=None,
+                   help="camera file for every image: a patchwrap camera dict in JSON or YAML ('model': pinhole, "
+                        "opencv, opencv_fisheye, mei or equirectangular, 'width', 'height' and the model's "
+                        "parameters, as a manifest's camera block), an OpenCV / ROS calibration (camera_matrix or "
+                        "K, distortion_coefficients, image_width, image_height), a KITTI-360 image_0x.yaml or a "
+                        "COLMAP cameras.txt holding one camera. With a KITTI --calib, a camera number instead: 03 "
+                        "reads P_rect_03 / P3 (default 02, the left colour camera)")
+    p.add_argument("--colmap", metavar="CAMERAS.TXT:ID", default=None,
+                   help="camera ID of a COLMAP cameras.txt for every image (:ID may be left out when the file "
+                        "holds one camera; COLMAP's pixel centres at +0.5 are converted)")
     p.add_argument("--manifest", type=Path, metavar="FILE",
-                   help="a data manifest.json (or its folder): predict exactly its images, each with its own K "
-                        "(pinhole only); no image arguments with it")
-    p.add_argument("--camera", default="02",
-                   help="which camera of a KITTI --calib file holding several: 02 reads P_rect_02 / P2, the left "
-                        "colour camera")
+                   help="a data manifest.json (or its folder): predict exactly its images, each with its own camera "
+                        "(K, or a camera block of any model with its valid_mask); no image arguments with it")
     p.add_argument("--glob", metavar="PATTERN", default=None,
                    help="choose the files of folders (e.g. '*.jpg'), or filter a manifest's images; with it nothing "
                         "is skipped as a depth map")
     p.add_argument("--constraints", type=str, default=None,
                    help="InputConstraints as JSON, e.g. '{\"stride\": 32, \"render_focal\": 715}'; default: the "
                         "adapter's own")
-    p.add_argument("--method", choices=["warp", "crop", "full"], default="warp",
-                   help="warp: rotated patch cameras; crop: plain crops; full: the whole image at once")
+    p.add_argument("--method", choices=["warp", "crop", "full", "undistort"], default="warp",
+                   help="warp: rotated patch cameras (over the field of view of a non-pinhole camera); crop: plain "
+                        "crops; full: the whole image at once (a non-pinhole image with the K of its on-axis "
+                        "resolution); undistort: one rectified square pinhole view of --undistort-fov degrees, "
+                        "merged back")
+    p.add_argument("--depth-kind", choices=["z", "distance"], default=None,
+                   help="depth written: z (along the optical axis) or distance (along each pixel's ray); default: "
+                        "the camera's own, z for pinhole and OpenCV, distance for fisheye, MEI and panoramas (z is "
+                        "undefined past 90 degrees off axis: such pixels are masked)")
     p.add_argument("--patch-size", type=_parse_size, default=None, metavar="HxW",
                    help="patch size; default: the adapter's input size")
     p.add_argument("--num-patches", type=_positive_int, default=None,
                    help="patches per row; default: enough to cover the image")
-    p.add_argument("--focal", type=float, default=None, help="patch focal f' (warp only); default: the image fy, "
-                                                             "or the adapter's training focal")
+    p.add_argument("--focal", type=float, default=None,
+                   help="patch focal f' (warp and undistort); default: the image fy (a non-pinhole camera: its "
+                        "on-axis pixels per radian), or the adapter's training focal")
     p.add_argument("--rows", type=_positive_int, default=1, help="rows of patches")
-    p.add_argument("--padding", type=float, default=0.0, help="extra overlap between patches, as a fraction")
+    p.add_argument("--padding", type=float, default=None,
+                   help="extra overlap between patches, as a fraction (pinhole); for other cameras the share of a "
+                        f"warp patch allowed outside the valid pixels; default: 0 for pinhole cameras, {FOV_PADDING} "
+                        "for others")
     p.add_argument("--rotation", choices=["upright", "paper"], default="upright",
                    help="patch camera rotation: upright (no roll) or the paper's")
+    p.add_argument("--down", type=_parse_down, default="0,1,0", metavar="X,Y,Z",
+                   help="gravity in the camera frame (x right, y down, z forward), e.g. from extrinsics or an IMU: "
+                        "warp patches of a non-pinhole camera are upright with respect to it")
+    p.add_argument("--undistort-fov", type=_parse_fov, default=UNDISTORT_FOV_DEG, metavar="DEG",
+                   help="field of view of the rectified view of --method undistort, degrees")
     _add_run_options(p)
     p.add_argument("--out", type=Path, default=Path("outputs/predict"), help="output folder")
     sub.add_parser("adapters", help="list the registered adapters and their default constraints",
                    formatter_class=_Formatter)
-    dm = sub.add_parser("demo", help="the bundled street-world model on an unseen 120-degree world frame: "
-                                     "full vs crop vs warp, metrics and a figure", formatter_class=_Formatter)
+    dm = sub.add_parser("demo", help="the bundled street-world model on an unseen world frame: full vs crop vs "
+                                     "warp on a 120-degree pinhole camera, or full vs undistort vs warp on a fisheye "
+                                     "or a panorama; metrics and a figure", formatter_class=_Formatter)
     dm.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     dm.add_argument("--frame", type=int, default=0, help="which held-out world frame (0, 1, ...)")
+    dm.add_argument("--camera", choices=DEMO_CAMERAS, default="pinhole",
+                    help="the camera of the frame: the 120-degree pinhole camera the model was trained on, a "
+                         "fisheye or a 360-degree panorama (the model never saw either)")
     t = sub.add_parser("finetune", help="fine-tune a depth model on warped patches (a YAML or JSON config; "
                                         "under torchrun: DDP)", formatter_class=_Formatter)
     t.add_argument("config", type=Path, help="config file (see patchwrap.finetune.config and the README)")
     t.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in the config's out_dir")
-    e = sub.add_parser("eval", help="score full / crop / warp of one model on a data set (a manifest.json folder)",
+    e = sub.add_parser("eval", help="score full / crop / warp / undistort of one model on a data set (a manifest.json "
+                                    "folder; pinhole or any other camera)",
                        formatter_class=_Formatter)
     e.add_argument("data", type=Path, help="folder with manifest.json (or the file itself)")
     e.add_argument("--model", required=True, help=MODEL_HELP)
@@ -457,12 +543,18 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--checkpoint", default=None,
                    help="local checkpoint for every method, or method=FILE,... (e.g. full=a.safetensors,warp=b.safetensors)")
     e.add_argument("--constraints", type=str, default=None, help="InputConstraints as JSON; default: the adapter's own")
-    e.add_argument("--methods", default="full,crop,warp", help="comma-separated methods to compare")
+    e.add_argument("--methods", default=None,
+                   help="comma-separated methods to compare, of full, crop, warp and undistort; default: "
+                        "full,crop,warp, or full,undistort,warp where the data has non-pinhole cameras")
     e.add_argument("--patch-size", type=_parse_size, default=None, metavar="HxW",
                    help="patch size for crop and warp; default: the adapter's input size")
     e.add_argument("--num-patches", type=_positive_int, default=None,
                    help="patches per row; default: enough to cover the image")
-    e.add_argument("--focal", type=float, default=None, help="patch focal f' for warp; default: the image fy")
+    e.add_argument("--focal", type=float, default=None,
+                   help="patch focal f' for warp and undistort; default: the image fy (a non-pinhole camera: its "
+                        "on-axis pixels per radian)")
+    e.add_argument("--undistort-fov", type=_parse_fov, default=UNDISTORT_FOV_DEG, metavar="DEG",
+                   help="field of view of the rectified view of method undistort, degrees")
     e.add_argument("--crop", choices=["garg", "eigen", "nyu_eigen", "kb"], default=None,
                    help="evaluation crop; default: none")
     e.add_argument("--min-depth", type=float, default=1e-3, help="smallest ground-truth depth scored, metres")
@@ -484,25 +576,46 @@ def _file_stamp(path: Optional[Path]) -> Optional[dict[str, Any]]:
     return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
+EVAL_METHODS = ("full", "crop", "warp", "undistort")
+
+
+def _has_other_cameras(data: Path) -> bool:
+    """Whether a data set's manifest holds a camera that is not pinhole (what ``--methods`` defaults on)."""
+    from .manifest import ManifestError, read_manifest
+
+    path = Path(data)
+    try:
+        manifest, _ = read_manifest(path / "manifest.json" if path.is_dir() else path)
+    except (ManifestError, OSError):  # the data set has read it already: a reader of its own may know more
+        return False
+    return any(e.camera_model != "pinhole" for e in manifest)
+
+
 def run_eval(args: argparse.Namespace) -> dict:
     from patchwrap.evals.datasets import ManifestDataset
     from patchwrap.evals.evaluate import RunMismatchError, evaluate
 
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    bad = [m for m in methods if m not in ("full", "crop", "warp")]
-    if not methods or bad:
-        raise UsageError(f"--methods must list full, crop and/or warp, got {args.methods!r}")
-    checkpoints = _checkpoints(args.checkpoint, methods)
+    text = args.methods
+    if text is not None:
+        methods = [m.strip() for m in text.split(",") if m.strip()]
+        bad = [m for m in methods if m not in EVAL_METHODS]
+        if not methods or bad:
+            raise UsageError(f"--methods must list {', '.join(EVAL_METHODS[:-1])} and/or {EVAL_METHODS[-1]}, "
+                             f"got {text!r}")
     try:
         dataset = ManifestDataset(args.data)
     except FileNotFoundError as exc:
         raise MissingInputError(str(exc)) from None
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if text is None:
+        methods = ["full", "undistort", "warp"] if _has_other_cameras(args.data) else ["full", "crop", "warp"]
+    checkpoints = _checkpoints(args.checkpoint, methods)
     wrappers = {}
     for m in methods:
         ns = argparse.Namespace(**vars(args))
-        ns.method, ns.rows, ns.padding, ns.rotation = m, 1, 0.0, "upright"
+        # padding None: 0 for pinhole images, the field-of-view padding for the others (the core decides)
+        ns.method, ns.rows, ns.padding, ns.rotation = m, 1, None, "upright"
         ns.checkpoint = checkpoints[m]
         if m == "full":
             ns.patch_size = ns.num_patches = ns.focal = None
@@ -539,7 +652,9 @@ def _wrapper(args: argparse.Namespace) -> PatchWrapper:
 
     options = dict(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches, focal=args.focal,
                    rows=args.rows, padding=args.padding, rotation=args.rotation, batch_size=args.batch_size,
-                   device=args.device, max_patch_pixels=args.max_patch_pixels, invalid_depth=args.invalid_depth)
+                   device=args.device, max_patch_pixels=args.max_patch_pixels, invalid_depth=args.invalid_depth,
+                   depth_kind=getattr(args, "depth_kind", None), down=getattr(args, "down", (0.0, 1.0, 0.0)),
+                   undistort_fov=getattr(args, "undistort_fov", UNDISTORT_FOV_DEG))
     try:  # the options alone (the model's own constraints are checked when the wrapper is built)
         check_layout_options(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches,
                              focal=args.focal, rows=args.rows, padding=args.padding, rotation=args.rotation,
@@ -585,11 +700,11 @@ def _save(out: Path, stem: str, rgb: np.ndarray, depth: np.ndarray, valid: np.nd
     return clipped
 
 
-def _read_jobs(files: Sequence[tuple[str, Path, np.ndarray]]) -> Iterator[tuple[str, np.ndarray, np.ndarray, None, np.ndarray]]:
+def _read_jobs(files: Sequence[tuple[str, Path, Any, str]]) -> Iterator[tuple[str, Any, np.ndarray, None, Any, str, Path]]:
     """One image at a time, read when its turn comes: a folder is never held in memory whole."""
-    for stem, f, K in files:
-        rgb = _read_rgb(f)
-        yield stem, rgb, rgb, None, K
+    for stem, f, camera, label in files:
+        image, rgb = _read_image(f)
+        yield stem, image, rgb, None, camera, label, f
 
 
 def _load_manifest(path: Path, what: str) -> tuple[list[ManifestEntry], Path]:
@@ -612,8 +727,101 @@ def _stems(paths: Sequence[Path]) -> list[str]:
     return [str(p.with_suffix("")).strip("/").replace("/", "_") for p in paths]
 
 
-def _predict_inputs(args: argparse.Namespace) -> list[tuple[str, Path, np.ndarray]]:
-    """(output name, image file, K) of every image to predict, all checked before the model is built."""
+_KITTI_CAMERA_NUMBER = re.compile(r"\d{1,2}")
+GIVE_CAMERA = ("give the camera: --K fx,fy,cx,cy, --calib FILE, --camera FILE, --colmap cameras.txt:ID or --manifest "
+               "FILE (or a folder holding a manifest.json, or a <stem>.camera.json / .camera.yaml beside each image)")
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line (a YAML parser's spans several)."""
+    return " ".join(str(exc).split())
+
+
+def _camera_option(args: argparse.Namespace) -> tuple[Optional[Path], str]:
+    """``--camera`` has two meanings: (the camera file, or None; the KITTI camera number of ``--calib``). A value of
+    one or two digits that names no file is the KITTI camera number (``--calib calib_cam_to_cam.txt --camera 03``)."""
+    value = getattr(args, "camera", None)
+    if value is None:
+        return None, "02"
+    if _KITTI_CAMERA_NUMBER.fullmatch(value) and not Path(value).exists():
+        if args.calib is None:
+            raise UsageError(f"--camera: no camera file {value} (a number such as {value} chooses the camera of a "
+                             "KITTI --calib file)")
+        return None, value
+    return Path(value), "02"
+
+
+def _check_one_camera(args: argparse.Namespace, camera_file: Optional[Path]) -> None:
+    given = [name for name, value in (("--K", args.K), ("--calib", args.calib), ("--camera", camera_file),
+                                      ("--colmap", args.colmap)) if value is not None]
+    if len(given) > 1:
+        raise UsageError(f"{given[0]} and {given[1]} both give the camera: give one of --K, --calib, --camera FILE "
+                         "and --colmap cameras.txt:ID")
+
+
+def _read_camera_arg(path: Path, what: str) -> Camera:
+    """The camera of a camera file (``--camera FILE``, or the file beside an image), named ``what`` in errors."""
+    from .camera_files import read_camera_file
+
+    try:
+        return read_camera_file(path)
+    except FileNotFoundError:
+        raise MissingInputError(f"{what}: no file {path}") from None
+    except (ValueError, TypeError) as exc:  # a COLMAP file of several cameras: choose on the command line
+        raise UsageError(f"{what}: " + _one_line(exc).replace("choose one with camera_id",
+                                                                "choose one with --colmap FILE:ID")) from None
+
+
+def _read_colmap_arg(spec: str) -> Camera:
+    from .camera_files import read_colmap_camera
+
+    try:
+        return read_colmap_camera(spec)
+    except FileNotFoundError as exc:
+        raise MissingInputError(f"--colmap: {_one_line(exc)}") from None
+    except (ValueError, TypeError) as exc:
+        raise UsageError(f"--colmap: {_one_line(exc)}") from None
+
+
+def _command_camera(args: argparse.Namespace) -> tuple[Any, Optional[str]]:
+    """The camera the command line gives every image (a Camera, a 3x3 K or None) and how it was given."""
+    camera_file, kitti_camera = _camera_option(args)
+    _check_one_camera(args, camera_file)
+    if camera_file is not None:
+        return _read_camera_arg(camera_file, "--camera"), f"--camera {camera_file}"
+    if args.colmap is not None:
+        return _read_colmap_arg(args.colmap), f"--colmap {args.colmap}"
+    if args.K is not None:
+        return args.K, "--K"
+    if args.calib is not None and Path(args.calib).suffix.lower() != ".json":
+        return read_calibration(args.calib, kitti_camera), f"--calib {args.calib}"
+    return None, None
+
+
+def _entry_camera(entry: ManifestEntry, root: Path, where: str) -> Any:
+    """The camera of a manifest entry: its K (pinhole without a mask: as before), else its source camera (any
+    model, with its valid mask: ``ManifestEntry.source_camera``)."""
+    if entry.camera_model == "pinhole" and entry.valid_mask is None:
+        return _entry_K(entry, where)
+    try:
+        return entry.source_camera(root, where=f"{where}: {entry.image}")
+    except FileNotFoundError as exc:
+        raise MissingInputError(f"{where}: {entry.image}: {_one_line(exc)}") from None
+    except (ValueError, TypeError) as exc:  # ManifestError: the message names the entry and the key
+        raise UsageError(_one_line(exc)) from None
+
+
+def _sidecar(image: Path) -> Optional[Path]:
+    """The camera file beside an image: ``<stem>.camera.json``, ``.camera.yaml`` or ``.camera.yml``."""
+    found = [q for q in (image.with_name(image.stem + s) for s in CAMERA_SIDECAR_SUFFIXES) if q.is_file()]
+    if len(found) > 1:
+        raise UsageError(f"{image}: {len(found)} camera files beside it ({', '.join(q.name for q in found)}): keep one")
+    return found[0] if found else None
+
+
+def _predict_inputs(args: argparse.Namespace) -> list[tuple[str, Path, Any, str]]:
+    """(output name, image file, camera, where the camera comes from) of every image to predict, all checked before
+    the model is built. The camera is a 3x3 K (pinhole: as given) or a ``patchwrap.cameras`` camera."""
     pattern = args.glob
     manifests: list[tuple[list[ManifestEntry], Path, str]] = []
     plain: list[Path] = []
@@ -626,62 +834,94 @@ def _predict_inputs(args: argparse.Namespace) -> list[tuple[str, Path, np.ndarra
             manifests.append((*_load_manifest(item / "manifest.json", str(item)), str(item / "manifest.json")))
         else:
             plain.append(item)  # a missing one is reported by _image_files, after the camera options are checked
-    calib_K: Optional[np.ndarray] = None
+    if args.calib is not None and not Path(args.calib).is_file():
+        raise UsageError(f"--calib: no file {args.calib}")
+    command_camera, command_label = _command_camera(args)
     calib_entries: dict[Path, ManifestEntry] = {}
     calib_manifest: Optional[tuple[list[ManifestEntry], Path]] = None
-    if args.calib is not None:
-        if not Path(args.calib).is_file():
-            raise UsageError(f"--calib: no file {args.calib}")
-        if Path(args.calib).suffix.lower() == ".json":
-            found = _json_calibration(Path(args.calib))
-            if isinstance(found, tuple):
-                calib_manifest = (list(found[0]), found[1])
-                calib_entries = {(found[1] / e.image).resolve(): e for e in found[0]}
-            else:
-                calib_K = found
+    if args.calib is not None and Path(args.calib).suffix.lower() == ".json":
+        found = _json_calibration(Path(args.calib))
+        if isinstance(found, tuple):
+            calib_manifest = (list(found[0]), found[1])
+            calib_entries = {(found[1] / e.image).resolve(): e for e in found[0]}
         else:
-            calib_K = read_calibration(args.calib, args.camera)
-    if plain and args.K is None and args.calib is None:
-        raise UsageError("give the camera: --K fx,fy,cx,cy, --calib FILE or --manifest FILE (or a folder holding a "
-                         "manifest.json)")
+            command_camera, command_label = found, f"--calib {args.calib}"
+    if plain and command_camera is None and calib_manifest is None \
+            and any(not p.exists() and _sidecar(p) is None for p in plain):
+        raise UsageError(GIVE_CAMERA)
 
-    def given_K(path: Path) -> Optional[np.ndarray]:
-        """The K the command line gives an image: --K, one --calib K, or its --calib manifest entry's."""
-        if args.K is not None:
-            return args.K
-        if calib_K is not None:
-            return calib_K
+    def given(path: Path) -> tuple[Any, Optional[str]]:
+        """The camera the command line gives an image: one for all, or its --calib manifest entry's."""
+        if command_camera is not None:
+            return command_camera, command_label
         if path.resolve() in calib_entries:
-            return _entry_K(calib_entries[path.resolve()], f"--calib {args.calib}")
-        return None
+            assert calib_manifest is not None
+            where = f"--calib {args.calib}"
+            return _entry_camera(calib_entries[path.resolve()], calib_manifest[1], where), where
+        return None, None
 
-    jobs: list[tuple[Path, np.ndarray]] = []
+    jobs: list[tuple[Path, Any, str]] = []
     for entries, root, where in manifests:
         chosen = [e for e in entries if pattern is None or fnmatch.fnmatch(e.image, pattern)]
         for e in chosen:
             path = root / e.image
-            K = given_K(path)
-            if K is None:
-                K = _entry_K(e, where)
-            if args.K is not None or calib_K is not None:
-                _entry_K(e, where)  # a non-pinhole image is refused whatever K is given
             if not path.is_file():
                 raise MissingInputError(f"{where}: no image {path}")
-            jobs.append((path, K))
+            camera, label = given(path)
+            if camera is None:
+                camera, label = _entry_camera(e, root, where), where
+            jobs.append((path, camera, label))
     if plain:
         files = _image_files(plain, pattern)
         fallback: Optional[np.ndarray] = None
+        uncamera: list[Path] = []
         for f in files:
-            K = given_K(f)
-            if K is None:
-                assert calib_manifest is not None
+            beside = _sidecar(f)
+            if beside is not None:  # the image's own camera wins over the command line's
+                jobs.append((f, _read_camera_arg(beside, f"camera file beside {f}"), str(beside)))
+                continue
+            camera, label = given(f)
+            if camera is None and calib_manifest is not None:
                 if fallback is None:
                     fallback = _single_K(calib_manifest[0], Path(args.calib), f"to {f}, which it does not list")
-                K = fallback
-            jobs.append((f, K))
+                camera, label = fallback, f"--calib {args.calib}"
+            if camera is None:
+                uncamera.append(f)
+                continue
+            jobs.append((f, camera, str(label)))
+        if uncamera:
+            names = ", ".join(str(f) for f in uncamera[:4]) + (", ..." if len(uncamera) > 4 else "")
+            raise UsageError(f"{GIVE_CAMERA}; no camera for {_plural(len(uncamera), 'image')}: {names}")
     if not jobs:
         raise MissingInputError("no images to predict" + (f" matching --glob {pattern!r}" if pattern else ""))
-    return list(zip(_stems([p for p, _ in jobs]), [p for p, _ in jobs], [K for _, K in jobs]))
+    stems = _stems([p for p, _, _ in jobs])
+    return [(stem, path, camera, label) for stem, (path, camera, label) in zip(stems, jobs)]
+
+
+def _check_camera_fits(camera: Any, label: str, path: Any, size: tuple[int, int]) -> None:
+    """A camera of another image size is the user's mistake: a UsageError naming the image and both sizes."""
+    if isinstance(camera, Camera):
+        if camera.image_size != size:
+            raise UsageError(f"{label}: the camera is for images of {camera.width} x {camera.height} (W x H), but "
+                             f"{path} is {size[1]} x {size[0]}; give the camera of this image (a resized image needs "
+                             "camera.scaled)")
+        return
+    try:  # a K given on the command line (or in a manifest) for an image of another size
+        check_intrinsics_fit(np.asarray(camera, dtype=np.float64), size)
+    except ValueError as exc:
+        raise UsageError(f"{path}: {exc}") from None
+
+
+def _camera_record(camera: Any, size: tuple[int, int]) -> tuple[Optional[list], dict[str, Any]]:
+    """(K as a list where the camera is pinhole, else None; the camera dict, as camera_from_dict reads it)."""
+    if not isinstance(camera, Camera):
+        K = np.asarray(camera, dtype=float)
+        return K.tolist(), Pinhole.from_matrix(K, size).to_dict()
+    return (camera.pinhole_K().tolist() if camera.is_pinhole else None), camera.to_dict()
+
+
+def _finite_or_none(values: Iterable[float]) -> list[Optional[float]]:
+    return [float(v) if math.isfinite(float(v)) else None for v in values]
 
 
 def run_predict(args: argparse.Namespace) -> dict:
@@ -691,12 +931,19 @@ def run_predict(args: argparse.Namespace) -> dict:
     if args.demo:
         from .synthetic import demo_camera, render_scene
 
+        if args.calib is not None:
+            raise UsageError("--demo renders its own scene: give its camera with --K, --camera FILE or --colmap, "
+                             "not --calib")
+        camera, label = _command_camera(args)
         wrapper = _wrapper(args)
-        K = args.K if args.K is not None else demo_camera(DEMO_SIZE, DEMO_HFOV_DEG)
-        image_t, truth = render_scene(DEMO_SIZE, K)
+        if camera is None:
+            camera, label = demo_camera(DEMO_SIZE, DEMO_HFOV_DEG), "demo"
+        size = camera.image_size if isinstance(camera, Camera) else DEMO_SIZE
+        kind = args.depth_kind or (camera.default_depth_kind if isinstance(camera, Camera) else "z")
+        image_t, truth = render_scene(size, camera, depth_kind=kind)
         rgb = (image_t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-        jobs: Iterable[tuple[str, Any, np.ndarray, Optional[np.ndarray], np.ndarray]] = [
-            ("demo", image_t, rgb, truth.numpy(), K)]
+        jobs: Iterable[tuple[str, Any, np.ndarray, Optional[np.ndarray], Any, str, Any]] = [
+            ("demo", image_t, rgb, truth.numpy(), camera, str(label), "the demo scene")]
         total = 1
         write_image(args.out / "demo_image.png", rgb)
     else:
@@ -706,28 +953,35 @@ def run_predict(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
     results = []
-    for stem, image, rgb, truth, K in tqdm(jobs, total=total, desc="predict", unit="image", disable=total < 2):
-        try:  # a K given on the command line (or in a manifest) for an image of another size
-            check_intrinsics_fit(np.asarray(K, dtype=np.float64), tuple(rgb.shape[:2]))
-        except ValueError as exc:
-            raise UsageError(f"{stem}: {exc}") from None
+    for stem, image, rgb, truth, camera, label, path in tqdm(jobs, total=total, desc="predict", unit="image",
+                                                            disable=total < 2):
+        size = (int(rgb.shape[0]), int(rgb.shape[1]))
+        _check_camera_fits(camera, label, path, size)
         t0 = time.perf_counter()
-        pred = wrapper.predict(image, K)
+        pred = wrapper.predict(image, camera)
         seconds = time.perf_counter() - t0
         depth = np.asarray(pred.depth.cpu() if torch.is_tensor(pred.depth) else pred.depth)
         valid = np.asarray(pred.valid.cpu() if torch.is_tensor(pred.valid) else pred.valid)
         clipped = _save(args.out, stem, rgb, depth, valid, pred.layout)
-        entry = {"image": stem, "K": np.asarray(K, dtype=float).tolist(), "layout": pred.layout.describe(),
-                 "valid_fraction": float(valid.mean()), "predict_seconds": round(seconds, 4),
-                 "clipped_above_255.99m": clipped, "patch_centers": [list(p.center) for p in pred.layout.patches]}
+        K, camera_dict = _camera_record(camera, size)
+        entry = {"image": stem, "K": K, "camera": camera_dict, "camera_source": label, "depth_kind": pred.depth_kind,
+                 "layout": pred.layout.describe(), "valid_fraction": float(valid.mean()),
+                 "predict_seconds": round(seconds, 4), "clipped_above_255.99m": clipped,
+                 "patch_centers": [_finite_or_none(p.center) for p in pred.layout.patches]}
+        if getattr(pred.layout, "is_ray", False):
+            entry["patch_directions"] = [[float(v) for v in p.direction] for p in pred.layout.patches]
         if truth is not None:
-            rel = np.abs(depth[valid] - truth[valid]) / truth[valid]
+            ok = valid & (truth > 0)
+            rel = np.abs(depth[ok] - truth[ok]) / truth[ok]
             entry["abs_rel_vs_exact_depth"] = {"median": float(np.median(rel)), "p99": float(np.percentile(rel, 99))}
         results.append(entry)
     Ks = [r["K"] for r in results]
-    # "K": the one K of the run, or None where the images had different K (each entry holds its own)
-    summary = {"K": Ks[0] if all(k == Ks[0] for k in Ks) else None, "adapter": args.adapter, "method": args.method,
-               "images": results}
+    kinds = {r["depth_kind"] for r in results}
+    # "K": the one K of the run, or None where the images had different K or are not pinhole (each entry holds its
+    # own camera); "depth_kind" likewise
+    summary = {"K": Ks[0] if all(k == Ks[0] for k in Ks) else None,
+               "depth_kind": next(iter(kinds)) if len(kinds) == 1 else None, "adapter": args.adapter,
+               "method": args.method, "images": results}
     write_json(args.out / "summary.json", summary)
     return summary
 
@@ -769,7 +1023,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.command == "demo":
             from patchwrap.evals.demo import run_demo
 
-            summary = run_demo(args.out, seed_index=args.frame)
+            # the pinhole demo as it always ran; another camera is run_demo's camera= (evals.demo, issue 12)
+            options = {} if args.camera == "pinhole" else {"camera": args.camera}
+            summary = run_demo(args.out, seed_index=args.frame, **options)
             print(summary["report"])
             print(f"frame {summary['frame']} in {summary['seconds']:.1f} s; wrote {args.out}/report.md, summary.json, "
                   "per_image.csv, figure_000.png")
@@ -794,15 +1050,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"patchwrap: error: {exc}", file=sys.stderr)
         return 2
     for entry in summary["images"]:
-        print(_singular_counts(f"{entry['image']}: {entry['layout']}; valid {100 * entry['valid_fraction']:.1f}%, "
-                               f"predict {entry['predict_seconds']:.2f} s"))
+        print(_singular_counts(f"{entry['image']}: {entry['layout']}; {DEPTH_KIND_WORDS[entry['depth_kind']]}, "
+                               f"valid {100 * entry['valid_fraction']:.1f}%, predict {entry['predict_seconds']:.2f} s"))
         if entry["clipped_above_255.99m"]:
             print(f"  {_plural(entry['clipped_above_255.99m'], 'pixel')} above 255.99 m clipped in the 16-bit PNG")
         if "abs_rel_vs_exact_depth" in entry:
             e = entry["abs_rel_vs_exact_depth"]
             print(f"  relative error vs the scene's exact depth: median {e['median']:.2e}, p99 {e['p99']:.2e}")
-    print(f"{_plural(len(summary['images']), 'image')}; wrote {args.out}/: <image>_depth.png (uint16, metres x 256), "
-          "<image>_depth.npy, <image>_color.png (layout drawn), summary.json (with each image's K)")
+    kind = summary["depth_kind"]
+    what = DEPTH_KIND_WORDS[kind] if kind else "each image's depth kind in summary.json"
+    print(f"{_plural(len(summary['images']), 'image')}; wrote {args.out}/: <image>_depth.png (uint16, metres x 256; "
+          f"{what}), <image>_depth.npy, <image>_color.png (layout drawn), summary.json (with each image's camera and "
+          "depth kind)")
     return 0
 
 

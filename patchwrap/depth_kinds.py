@@ -21,8 +21,8 @@ from .cameras import Camera
 from .geometry import pixel_grid, pixel_rays
 
 if TYPE_CHECKING:
-    from .patch_camera import PatchLayout
     from .merge import MergedDepth
+    from .patch_camera import PatchLayout
 
 __all__ = ["DepthKind", "DEPTH_KINDS", "default_depth_kind", "as_depth_kind", "point_map", "camera_cache_key"]
 

@@ -33,9 +33,9 @@ __all__ = ["plan_fov_layout", "make_ray_patch", "admissible_directions", "fov_co
 #: rectangles cannot follow a fisheye's round edge: 94% of the KITTI-360 frame's valid pixels, 99% at 0.25).
 DEFAULT_FOV_PADDING = 0.25
 #: The greedy placement stops once this share of the valid source pixels is seen.
-DEFAULT_FOV_TARGET = 0.99
+DEFAULT_FOV_TARGET = 0.995
 #: ... or once the best patch adds less than this share.
-_MIN_GAIN = 0.002
+_MIN_GAIN = 0.0005
 _MAX_PATCHES = 64
 #: Candidate directions over the whole sphere (fewer within a fisheye's cap).
 _SPHERE_CANDIDATES = 1200
@@ -191,25 +191,33 @@ def _greedy(inside: np.ndarray, weights: np.ndarray, target: float, count: Optio
 
 
 def _shapes(camera: Camera, c: InputConstraints, f: float, patch_size: Optional[tuple[int, int]],
-            budget: Optional[int]) -> list[tuple[int, int]]:
-    """Patch sizes (h, w) to score: the given or fixed one, else heights of ``_PATCH_VFOVS`` at f' with the
-    constraints' aspect (1.5 when free), rounded to the stride and kept under the pixel budget."""
+            budget: Optional[int], focal_free: bool) -> list[tuple[tuple[int, int], float]]:
+    """(size (h, w), f') pairs to score: the given or fixed size at f', else heights of ``_PATCH_VFOVS`` at f' with
+    the constraints' aspect (1.5 when free), rounded to the stride and kept under the pixel budget. A size below the
+    constraints' pixel range is rendered at a larger f' (same field of view) where nothing fixes f'."""
     if patch_size is not None:
-        return [tuple(patch_size)]
+        return [(tuple(patch_size), f)]
     if c.input_size is not None:
-        return [tuple(c.input_size)]
+        return [(tuple(c.input_size), f)]
     stride = c.stride
     lo, hi = c.aspect_range if c.aspect_range is not None else (1.5, 1.5)
     aspect = min(max(1.5, lo), hi)
+    bound = budget
+    if c.pixel_range is not None:
+        bound = c.pixel_range[1] if bound is None else min(bound, c.pixel_range[1])
     out = []
     for vfov in _PATCH_VFOVS:
-        h = max(stride, int(round(2 * f * math.tan(math.radians(vfov) / 2) / stride)) * stride)
+        t = math.tan(math.radians(vfov) / 2)
+        fs = f
+        if focal_free and c.pixel_range is not None and (2 * f * t) ** 2 * aspect < c.pixel_range[0]:
+            fs = math.sqrt(c.pixel_range[0] / aspect) / (2 * t) * 1.02
+        h = max(stride, int(round(2 * fs * t / stride)) * stride)
         w = max(stride, int(round(h * aspect / stride)) * stride)
-        if budget is not None and h * w > budget:
-            h = max(stride, int(math.sqrt(budget / aspect)) // stride * stride)
-            w = max(stride, min(int(budget / h), int(round(h * aspect))) // stride * stride)
+        if bound is not None and h * w > bound:
+            h = max(stride, int(math.sqrt(bound / aspect)) // stride * stride)
+            w = max(stride, min(int(bound / h), int(round(h * aspect))) // stride * stride)
         if not c.size_violations((h, w)):
-            out.append((h, w))
+            out.append(((h, w), fs))
     return list(dict.fromkeys(out))
 
 
@@ -250,8 +258,9 @@ def plan_fov_layout(
         azimuths = np.arctan2(directions[:, 0], directions[:, 2])
         Rs = rotations_toward_rays(directions, down, azimuths)
         best = None
-        for size in _shapes(camera, c, f, patch_size, budget):
-            K_patch = patch_intrinsics(size, f)
+        focal_free = focal is None and c.render_focal is None
+        for size, fs in _shapes(camera, c, f, patch_size, budget, focal_free):
+            K_patch = patch_intrinsics(size, fs)
             ok = _admissible(camera, mask, Rs, K_patch, size, padding)
             if not ok.any():
                 continue
@@ -262,13 +271,18 @@ def plan_fov_layout(
             # else the best coverage
             key = (not reached, 0.0 if reached else -share, -size[0], len(picks))
             if best is None or key < best[0]:
-                best = (key, size, Rs[ok][picks])
+                best = (key, size, fs, Rs[ok][picks])
         if best is None:
-            tried = ", ".join(f"{h}x{w}" for h, w in _shapes(camera, c, f, patch_size, budget))
-            raise ValueError(f"no admissible patch: no patch of {tried or 'any size the constraints allow'} "
-                             f"at f'={f:.1f} keeps at most padding={padding} of its pixels outside the camera's valid "
-                             "pixels: use a smaller patch_size or focal, or a larger padding")
-        _, chosen_size, chosen_R = best
+            tried = ", ".join(f"{h}x{w} at f'={g:.1f}" for (h, w), g in _shapes(camera, c, f, patch_size, budget,
+                                                                                 focal_free))
+            if not tried:
+                raise ValueError(f"no patch size satisfies the constraints at f'={f:.1f} for the {camera.model} camera "
+                                 f"(stride {c.stride}, pixel range {c.pixel_range}, aspect range {c.aspect_range}): "
+                                 "give patch_size or focal")
+            raise ValueError(f"no admissible patch: no patch of {tried} keeps at most padding={padding} of its "
+                             "pixels outside the camera's valid pixels: use a smaller patch_size or focal, or a "
+                             "larger padding")
+        _, chosen_size, f, chosen_R = best
     K_patch = patch_intrinsics(chosen_size, f)
     patches = []
     for R in chosen_R:

@@ -477,7 +477,9 @@ def _plan_layout(
     if isinstance(K, Camera):
         camera = as_camera(K, image_size, "camera")
         if method == "undistort" or (not camera.is_pinhole and method == "warp"):
-            budget, _ = _budget(c, max_patch_pixels, patch_size, "warp")
+            budget, default_budget = _budget(c, max_patch_pixels, patch_size, "warp")
+            if method == "undistort" and default_budget:
+                budget = None  # one view at the camera's own resolution (DESIGN.md), not the many-patch bound
             layout = plan_fov_layout(camera, constraints=c, method=method, patch_size=patch_size,
                                      num_patches=num_patches, focal=focal, padding=padding, down=down, budget=budget,
                                      undistort_fov=undistort_fov)

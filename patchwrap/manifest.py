@@ -2,26 +2,37 @@
 
 A manifest is a JSON list of entries ``{"image", "depth", "depth_scale", "K" | "camera", "depth_kind",
 "valid_mask", "source"}``; paths are relative to the manifest's folder. A pinhole entry gives ``K`` (3x3) or
-``"camera": {"model": "pinhole", "fx", "fy", "cx", "cy", ...}``; other cameras give a ``camera`` block
-(``"mei"``: unified model with ``xi``, ``k1``, ``k2``, ``p1``, ``p2``; ``"equirectangular"``: full sphere) and
-usually ``"depth_kind": "distance"``. ``read_manifest`` raises ``ManifestError`` (a ``ValueError``) naming the
-file, the entry and the key of the first problem; keys outside the schema are ignored.
+``"camera": {"model": "pinhole", "fx", "fy", "cx", "cy", ...}`` (``width`` and ``height`` optional: the image's
+size). Any other camera of ``patchwrap.cameras`` gives a ``camera`` block read by
+``patchwrap.cameras.camera_from_dict`` (models ``opencv``, ``opencv_fisheye``, ``mei``, ``equirectangular``;
+parameters named as there, angles in degrees, ``width`` and ``height`` required) and usually
+``"depth_kind": "distance"``; ``valid_mask`` is a PNG, non-zero where the camera sees the scene (an ego car
+removed). ``ManifestEntry.source_camera(root)`` is the entry's camera, mask applied. ``read_manifest`` raises
+``ManifestError`` (a ``ValueError``) naming the file, the entry and the key of the first problem; keys outside
+the schema are ignored at the entry level, but a camera block holds only its model's keys.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import TYPE_CHECKING, Any, Literal, Optional, Union
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, RootModel, ValidationError, field_validator, model_validator
 
-__all__ = ["ManifestError", "UnsupportedCameraError", "PinholeCamera", "MeiCamera", "EquirectangularCamera",
-           "ManifestEntry", "Manifest", "read_manifest", "SUPPORTED_CAMERA_MODELS"]
+if TYPE_CHECKING:
+    from .cameras import Camera
 
-#: camera models the patch wrapper can run on today (the others are parsed, then refused by ``pinhole_K``)
-SUPPORTED_CAMERA_MODELS = ("pinhole",)
+__all__ = ["ManifestError", "UnsupportedCameraError", "ManifestEntry", "Manifest", "read_manifest",
+           "SUPPORTED_CAMERA_MODELS"]
+
+#: camera models a manifest's ``camera`` block may name (every model of ``patchwrap.cameras``)
+SUPPORTED_CAMERA_MODELS = ("pinhole", "opencv", "opencv_fisheye", "mei", "equirectangular")
+
+#: what a ``camera`` block becomes a ``Camera`` with when it gives no size (pinhole blocks only): checked only
+_PLACEHOLDER_SIZE = 1
 
 
 class ManifestError(ValueError):
@@ -29,49 +40,62 @@ class ManifestError(ValueError):
 
 
 class UnsupportedCameraError(ManifestError):
-    """A valid entry whose camera model the wrapper does not support yet (only pinhole)."""
+    """``ManifestEntry.pinhole_K()`` of an entry whose camera is not pinhole: use ``source_camera(root)``."""
 
 
-class _Camera(BaseModel):
-    model_config = ConfigDict(extra="ignore", frozen=True)
-    width: Optional[int] = Field(default=None, gt=0)
-    height: Optional[int] = Field(default=None, gt=0)
-    max_angle_deg: Optional[float] = Field(default=None, gt=0, le=180)
+_CLASS_NAMES = ("Pinhole", "OpenCV", "Fisheye", "Mei", "Equirectangular")
 
 
-class PinholeCamera(_Camera):
-    model: Literal["pinhole"]
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
+def _camera_key(message: str) -> str:
+    """The camera block's key a ``camera_from_dict`` error is about (``camera.<key>``), else ``camera``."""
+    m = re.search(r"\b(?:" + "|".join(_CLASS_NAMES) + r")\.(\w+)", message)
+    if m:
+        key = m.group(1)
+        return "camera." + ("max_angle_deg" if key == "max_angle" else key)
+    m = re.search(r"\b(lon_min|lon_max|lat_min|lat_max)\b", message)  # windows: degrees in the block
+    if m:
+        return f"camera.{m.group(1)}_deg"
+    m = re.search(r"camera dict (?:key )?'(\w+)'", message)
+    if m:
+        return f"camera.{m.group(1)}"
+    return "camera"
 
 
-class MeiCamera(_Camera):
-    """The unified (Mei) model of KITTI-360's fisheyes: a unit-sphere point shifted by ``xi``, then radial
-    ``k1``, ``k2`` and tangential ``p1``, ``p2`` distortion, then the pinhole ``fx, fy, cx, cy``."""
+class _CameraBlockError(ValueError):
+    """A bad ``camera`` block: ``key`` is the dotted key (``camera.xi``) the message is about."""
 
-    model: Literal["mei"]
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
-    xi: float
-    k1: float = 0.0
-    k2: float = 0.0
-    p1: float = 0.0
-    p2: float = 0.0
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(message)
+        self.key = key
 
 
-class EquirectangularCamera(_Camera):
-    """A full-sphere panorama: longitude along the width, latitude along the height."""
+def _build_camera(block: dict[str, Any], image_size: Optional[tuple[int, int]] = None) -> Camera:
+    """The Camera of a ``camera`` block; a pinhole block without a size takes ``image_size`` (H, W)."""
+    # _dict_fields: the keys each model takes (the table camera_from_dict checks them with)
+    from .cameras import CAMERA_MODELS, _dict_fields, camera_from_dict
 
-    model: Literal["equirectangular"]
-    width: int = Field(gt=0)
-    height: int = Field(gt=0)
-
-
-Camera = Annotated[Union[PinholeCamera, MeiCamera, EquirectangularCamera], Field(discriminator="model")]
+    model = block.get("model")
+    if model not in CAMERA_MODELS:
+        raise _CameraBlockError("camera", f"'model' must be one of {', '.join(SUPPORTED_CAMERA_MODELS)}, got {model!r}")
+    required, optional = _dict_fields(CAMERA_MODELS[model])
+    d = dict(block)
+    if model == "pinhole":  # the old schema: a pinhole block may leave the size to the image
+        for key, n in (("width", 1), ("height", 0)):
+            if key not in d:
+                d[key] = _PLACEHOLDER_SIZE if image_size is None else int(image_size[n])
+    order = [f for f in CAMERA_MODELS[model]._params if f in required] + ["width", "height"]
+    missing = [k for k in order if k in required and k not in d] + sorted(required - set(d) - set(order))
+    if missing:
+        more = f" (also missing: {', '.join('camera.' + k for k in missing[1:])})" if len(missing) > 1 else ""
+        raise _CameraBlockError(f"camera.{missing[0]}", f"Field required for camera model {model!r}{more}")
+    unknown = sorted(set(d) - required - optional - {"model"})
+    if unknown:
+        raise _CameraBlockError(f"camera.{unknown[0]}", f"not a key of camera model {model!r} (it takes "
+                                                        f"{', '.join(sorted(required | optional))})")
+    try:
+        return camera_from_dict(d)
+    except (TypeError, ValueError) as exc:
+        raise _CameraBlockError(_camera_key(str(exc)), str(exc)) from None
 
 
 class ManifestEntry(BaseModel):
@@ -83,7 +107,7 @@ class ManifestEntry(BaseModel):
     depth_scale: Optional[float] = Field(default=None, gt=0)
     K_: Optional[tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]] = Field(
         default=None, alias="K")
-    camera: Optional[Camera] = None
+    camera: Optional[dict[str, Any]] = None
     depth_kind: Optional[Literal["z", "distance"]] = None
     valid_mask: Optional[str] = None
     source: Optional[str] = None
@@ -102,8 +126,13 @@ class ManifestEntry(BaseModel):
     def _check_camera(self) -> ManifestEntry:
         if self.K_ is None and self.camera is None:
             raise ValueError("give 'K' (3x3) or a 'camera' block")
-        if self.K_ is not None and self.camera is not None and self.camera.model != "pinhole":
-            raise ValueError(f"'K' and a {self.camera.model!r} camera block contradict each other: give one")
+        if self.camera is not None:
+            camera = _build_camera(self.camera)  # _CameraBlockError: read_manifest names its key
+            if self.K_ is not None:
+                if not camera.is_pinhole or camera.model != "pinhole":
+                    raise ValueError(f"'K' and a {camera.model!r} camera block contradict each other: give one")
+                if not np.allclose(camera.pinhole_K(), np.asarray(self.K_), rtol=1e-9, atol=1e-9):
+                    raise ValueError("'K' and the pinhole camera block differ: give one")
         return self
 
     @property
@@ -113,24 +142,100 @@ class ManifestEntry(BaseModel):
 
     @property
     def camera_model(self) -> str:
-        return "pinhole" if self.camera is None else self.camera.model
+        """The camera model's name ("pinhole" for a K)."""
+        return "pinhole" if self.camera is None else str(self.camera["model"])
+
+    @property
+    def is_pinhole(self) -> bool:
+        return self.camera_model == "pinhole"
 
     @property
     def kind_of_depth(self) -> str:
         """``depth_kind``, defaulting to "z" (pinhole folders)."""
         return self.depth_kind or "z"
 
+    @property
+    def camera_size(self) -> Optional[tuple[int, int]]:
+        """(H, W) the camera block gives, or None (a K, or a pinhole block without a size: the image's)."""
+        if self.camera is None or "width" not in self.camera or "height" not in self.camera:
+            return None
+        return int(self.camera["height"]), int(self.camera["width"])
+
     def pinhole_K(self) -> np.ndarray:
-        """K (3, 3) float64 of a pinhole entry; any other camera model raises ``UnsupportedCameraError``."""
+        """K (3, 3) float64 of a pinhole entry; any other camera model raises ``UnsupportedCameraError`` (use
+        ``source_camera(root)``: every model works through it)."""
         if self.K_ is not None:
             return np.asarray(self.K_, dtype=np.float64)
-        cam = self.camera
-        if isinstance(cam, PinholeCamera):
-            return np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
-        assert cam is not None
+        assert self.camera is not None
+        if self.camera_model == "pinhole":
+            c = self.camera
+            return np.array([[float(c["fx"]), 0.0, float(c["cx"])], [0.0, float(c["fy"]), float(c["cy"])],
+                             [0.0, 0.0, 1.0]])
         raise UnsupportedCameraError(
-            f"{self.image}: camera model {cam.model!r} is not supported yet: only pinhole; "
-            f"supported models: {', '.join(SUPPORTED_CAMERA_MODELS)} (non-pinhole cameras come with a later release)")
+            f"{self.image}: camera model {self.camera_model!r} has no pinhole K: pinhole_K() is for pinhole entries; "
+            "use ManifestEntry.source_camera(root) (a patchwrap.cameras camera that PatchWrapper.predict takes)")
+
+    def source_camera(self, root: Union[str, Path], image_size: Optional[tuple[int, int]] = None,
+                      where: Optional[str] = None) -> Camera:
+        """The entry's ``patchwrap.cameras`` camera (a ``Pinhole`` for a K), with its ``valid_mask`` PNG applied.
+
+        ``root``: the folder the entry's paths are relative to (``read_manifest``'s second value). ``image_size``
+        (H, W): the image's size when the caller has read it; a K or a pinhole block without a size needs it (it
+        is read from the image file otherwise), and a camera block of another size is refused. ``where`` names
+        the entry in errors (default: its image). Raises ``ManifestError`` naming the key (``camera.width``,
+        ``valid_mask``), ``FileNotFoundError`` for a missing file.
+        """
+        from .cameras import Pinhole
+
+        root = Path(root)
+        where = where or self.image
+        size = self.camera_size
+        if image_size is not None:
+            image_size = (int(image_size[0]), int(image_size[1]))
+            if size is not None and size != image_size:
+                raise ManifestError(f"{where}: key 'camera.width'/'camera.height': the camera block is for "
+                                    f"{size[1]}x{size[0]} images, but the image is {image_size[1]}x{image_size[0]}")
+        elif size is None:
+            image_size = _read_size(root / self.image)
+        size = size or image_size
+        assert size is not None
+        if self.camera is None:
+            camera: Camera = Pinhole.from_matrix(self.pinhole_K(), size)
+        else:
+            try:
+                camera = _build_camera(self.camera, size)
+            except _CameraBlockError as exc:
+                raise ManifestError(f"{where}: key '{exc.key}': {exc}") from None
+        if self.valid_mask is not None:
+            mask = _read_mask(root / self.valid_mask)
+            if mask.shape != size:
+                raise ManifestError(f"{where}: key 'valid_mask': {self.valid_mask} is {mask.shape[1]}x{mask.shape[0]}, "
+                                    f"the camera's images are {size[1]}x{size[0]}")
+            camera = camera.with_mask(mask)
+        return camera
+
+
+def _read_size(path: Path) -> tuple[int, int]:
+    import cv2
+
+    if not path.is_file():
+        raise FileNotFoundError(f"image not found: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"cannot read image {path}")
+    return int(img.shape[0]), int(img.shape[1])
+
+
+def _read_mask(path: Path) -> np.ndarray:
+    """A mask PNG as (H, W) bool: non-zero where the camera sees the scene (any channel)."""
+    import cv2
+
+    if not path.is_file():
+        raise FileNotFoundError(f"valid mask not found: {path}")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"cannot read the valid mask {path}")
+    return (raw > 0) if raw.ndim == 2 else (raw > 0).any(axis=-1)
 
 
 class Manifest(RootModel[list[ManifestEntry]]):
@@ -154,12 +259,13 @@ def _format_error(path: Path, data: Any, exc: ValidationError) -> str:
         index = loc.pop(0)
         image = data[index].get("image") if isinstance(data[index], dict) else None
         where += f": entry {index}" + (f" ({image})" if isinstance(image, str) else "")
-    # drop the discriminator's tag ('camera', 'mei', 'xi' -> camera.xi) and tuple indices of K
-    keys = [str(k) for k in loc if not isinstance(k, int)]
-    if len(keys) >= 2 and keys[0] == "camera" and keys[1] in ("pinhole", "mei", "equirectangular"):
-        keys.pop(1)
+    keys = [str(k) for k in loc if not isinstance(k, int)]  # tuple indices of K dropped
     key = ".".join(keys).replace("K_", "K")
-    msg = err["msg"].removeprefix("Value error, ")
+    cause = (err.get("ctx") or {}).get("error")
+    if isinstance(cause, _CameraBlockError):
+        key, msg = cause.key, str(cause)
+    else:
+        msg = err["msg"].removeprefix("Value error, ")
     more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
     return f"{where}: " + (f"key '{key}': " if key else "") + msg + more
 

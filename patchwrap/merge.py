@@ -1,8 +1,10 @@
 """Re-project patch depths into the image camera and merge them (seed paper eq. 14-15, DESIGN.md "Merge").
 
 Convention: for image pixel p, q = H p gives the continuous patch coordinate u = (q_x, q_y) / q_z and
-r_z = q_z; the patch's z-depth z' read at the nearest patch pixel of u gives z = z' / r_z. Weights
-are merged in the log domain (running max per pixel), so the narrow Gaussian never underflows to 0/0.
+r_z = q_z; the patch's z-depth z' read at the nearest patch pixel of u gives z = z' / r_z. For a ray
+layout (a non-pinhole source) q = R rhat with rhat the unit ray of p, u = pi(K' q), and z' / q_z is the
+distance along rhat (DESIGN.md "Any camera"). Weights are merged in the log domain (running max per
+pixel), so the narrow Gaussian never underflows to 0/0.
 """
 
 from __future__ import annotations

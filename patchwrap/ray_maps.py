@@ -60,8 +60,9 @@ def source_rays(layout: PatchLayout, device=None) -> tuple[torch.Tensor, torch.T
 
 def patch_source_points(layout: PatchLayout, device=None, dtype: torch.dtype = torch.float64
                         ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Source pixels read by every patch pixel, (N, h, w, 2), and whether each lands on a valid source pixel
-    (N, h, w) (the camera's domain, the image, the valid mask at the nearest pixel)."""
+    """Source pixels read by every patch pixel, (N, h, w, 2), and whether each sees the scene (N, h, w): in the
+    camera's domain, in the image, and all 2 x 2 source pixels its bilinear read touches valid (mask, image
+    circle; clamped at the image border as ``grid_sample``'s border padding)."""
     cache = _cache(layout)
     key = ("points", str(torch.device(device) if device is not None else torch.device("cpu")))
     if key not in cache:
@@ -80,12 +81,18 @@ def _patch_source_points(layout: PatchLayout, device) -> tuple[torch.Tensor, tor
         src = r @ torch.as_tensor(p.R, dtype=torch.float64, device=device)
         xy, ok = cam.project(src)
         ok = ok & cam.in_image(xy)
-        xi = torch.floor(xy[..., 0] + 0.5)
-        if cam.wraps:
-            xi = torch.remainder(xi, cam.width)
-        xi = xi.clamp(0, cam.width - 1).long()
-        yi = torch.floor(xy[..., 1] + 0.5).clamp(0, cam.height - 1).long()
-        ok = ok & valid_src[yi, xi]
+        # bilinear colour reads the 2 x 2 source pixels around xy: all of them must see the scene, or the black
+        # outside a fisheye's image circle (or a masked ego car) would bleed into the patch
+        x0 = torch.floor(xy[..., 0])
+        y0 = torch.floor(xy[..., 1])
+        for dx in (0, 1):
+            for dy in (0, 1):
+                xi = x0 + dx
+                if cam.wraps:
+                    xi = torch.remainder(xi, cam.width)
+                xi = xi.clamp(0, cam.width - 1).long()
+                yi = (y0 + dy).clamp(0, cam.height - 1).long()
+                ok = ok & valid_src[yi, xi]
         xys.append(xy)
         oks.append(ok)
     return torch.stack(xys), torch.stack(oks)

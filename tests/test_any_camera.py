@@ -191,22 +191,48 @@ def _kitti360():
     return camera_from_dict(entry["camera"]).with_mask(mask), depth
 
 
+def _lost_in_collisions(camera, layout, depth: np.ndarray) -> np.ndarray:
+    """Independently of patchwrap.extract: the LiDAR pixels (H, W) that some patch sees but that lose their patch
+    pixel there to a nearer point (the splat keeps the nearest one)."""
+    ys, xs = np.nonzero(depth > 0)
+    rays, ok = camera.unproject(np.stack([xs, ys], 1).astype(np.float64))
+    rho = depth[ys, xs]
+    lost = np.zeros(len(xs), dtype=bool)
+    for p in layout.patches:
+        q = rays @ p.R.T
+        h, w = p.size
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.floor(p.K[0, 0] * q[:, 0] / q[:, 2] + p.K[0, 2] + 0.5)
+            v = np.floor(p.K[1, 1] * q[:, 1] / q[:, 2] + p.K[1, 2] + 0.5)
+        seen = ok & (q[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        cell = np.where(seen, v * w + u, -1).astype(np.int64)
+        z = rho * q[:, 2]
+        best = np.full(h * w, np.inf)
+        np.minimum.at(best, cell[seen], z[seen])
+        lost |= seen & (z > best[np.maximum(cell, 0)])
+    out = np.zeros(depth.shape, dtype=bool)
+    out[ys[lost], xs[lost]] = True
+    return out
+
+
 @needs_data
 def test_lidar_distance_round_trip_on_the_kitti360_frame():
-    """Every LiDAR point that keeps its patch pixel in every patch that sees it comes back to 1e-3."""
+    """Splat the LiDAR distances into the default layout's patches and merge them back: every point that keeps its
+    patch pixel in every patch that sees it comes back to 1e-3 (KITTI-360 stores int() of the projection, so the
+    points sit on pixel centres only up to half a pixel; the round trip does not care)."""
     camera, depth = _kitti360()
+    depth = np.where(camera.valid_mask(), depth, 0.0)
     layout = plan_layout(camera.image_size, camera)
     assert layout.coverage >= 0.95
     patches = extract_depth(depth, layout, depth_kind="distance")
     merged = merge_patches(patches.depth, layout)
-    pts = (depth > 0) & camera.valid_mask()
-    back = merged.depth.numpy()[pts]
-    truth = depth[pts]
-    reached = merged.valid.numpy()[pts]
-    exact = np.abs(back - truth) <= 1e-3 * truth
-    assert reached.mean() > 0.9
-    assert exact[reached].mean() > 0.9, f"{exact[reached].mean():.3f} of the reached points came back"
-    assert int(patches.collided.sum()) >= 0
+    lost = _lost_in_collisions(camera, layout, depth)
+    kept = (depth > 0) & ~lost
+    back = merged.depth.numpy()
+    assert merged.valid.numpy()[kept].mean() > 0.99
+    kept &= merged.valid.numpy()
+    np.testing.assert_allclose(back[kept], depth[kept], rtol=1e-3)
+    assert 0 < lost.sum() <= int(patches.collided.sum())
 
 
 @needs_data

@@ -621,6 +621,103 @@ def test_kitti360_valid_mask_on_the_real_frame():
     assert np.array_equal(masked, v & scene) and masked.mean() < v.mean()
 
 
+# ------------------------------------------------------------------------------------------------ fast solve
+
+
+FOLD_K1 = -0.5  # OpenCV / MEI distortion with a fold inside the image: d(r (1 + k1 r^2))/dr = 0 at r = sqrt(2/3)
+
+SOLVE_CAMERAS = {
+    "opencv": lambda: opencv().scaled(0.5),
+    "opencv_rational": lambda: OpenCV(250.0, 251.0, 159.7, 120.2, k1=0.05, k2=-0.01, p1=-2e-3, p2=1e-3, k3=0.002,
+                                      k4=0.01, k5=-0.002, k6=0.001, width=320, height=240),
+    "fisheye": lambda: fisheye190().scaled(0.25),
+    "mei": lambda: kitti().scaled(0.25),
+    "mei_100deg": lambda: kitti(max_angle=math.radians(100)).scaled(0.25),
+    # folds inside the image: the fast path must leave the pixels near them to the robust solve
+    "opencv_fold": lambda: OpenCV(250.0, 250.0, 159.5, 119.5, FOLD_K1, p1=2e-3, p2=-1e-3, width=320, height=240,
+                                  max_angle=math.atan(math.sqrt(1 / (3 * -FOLD_K1))) - 1e-6),
+    "fisheye_fold": lambda: Fisheye(75.0, 75.0, 127.5, 127.5, -0.1, width=256, height=256),
+    "mei_fold": lambda: Mei(150.0, 150.0, 160.0, 120.0, 1.5, k1=-0.6, p2=1e-3, width=320, height=240),
+    "mei_small_xi": lambda: Mei(150.0, 150.0, 160.0, 120.0, 0.5, k1=-0.2, k2=0.05, p1=1e-3, width=320, height=240),
+}
+
+
+@pytest.mark.parametrize("name", list(SOLVE_CAMERAS))
+def test_fast_solve_agrees_with_the_robust_solve(name):
+    # the per-image solve (coarse-grid start) and unproject (table start), each with its fallback, against
+    # Newton run to convergence from the distorted point for every pixel: the same valid pixels, the same rays
+    cam = SOLVE_CAMERAS[name]()
+    grid = pixel_grid(cam)
+    u, v = grid[..., 0].ravel(), grid[..., 1].ravel()
+    with np.errstate(all="ignore"):
+        x, y, z, ok, angle = cam._solve_robust(u, v)
+    ref = (ok & (angle <= cam.max_angle)).reshape(cam.image_size)
+    ref_rays = np.stack((x, y, z), axis=-1).reshape(grid.shape[:-1] + (3,))
+    # a real test: many valid pixels and, except where the whole image is valid, invalid ones
+    assert ref.mean() > 0.2 and (not ref.all() or name in ("opencv", "opencv_rational", "mei_small_xi"))
+    v_grid = cam.valid_mask()
+    rays, ok_un = cam.unproject(grid)
+    assert np.array_equal(v_grid, ref) and np.array_equal(ok_un, ref)
+    grid_rays = cam.pixel_rays()[0].numpy()
+    assert np.abs(grid_rays - ref_rays)[ref].max() < 1e-9 and np.abs(rays - ref_rays)[ref].max() < 1e-9
+    assert np.all(grid_rays[~ref] == (0.0, 0.0, 1.0)) and np.all(rays[~ref] == (0.0, 0.0, 1.0))
+    for r in (grid_rays, rays):
+        xy, ok2 = cam.project(r)
+        assert ok2[ref].all() and np.linalg.norm(xy - grid, axis=-1)[ref].max() < 1e-6
+
+
+def test_pixel_rays_and_valid_mask_share_one_solve(monkeypatch):
+    calls = []
+    solve = Camera._grid_geometry
+    monkeypatch.setattr(Camera, "_grid_geometry", lambda self: calls.append(1) or solve(self))
+    cam = fisheye190().scaled(0.25)
+    v = cam.valid_mask()
+    rays, ok = cam.pixel_rays()
+    rays32, ok32 = cam.pixel_rays(dtype=torch.float32)
+    assert np.array_equal(ok.numpy(), v) and np.array_equal(ok32.numpy(), v) and rays32.dtype == torch.float32
+    assert torch.equal(rays32, rays.to(torch.float32))
+    cam.off_axis_angle()
+    cam.depth_from_distance(np.ones(cam.image_size))
+    narrow = cam.with_max_angle(math.radians(60)).with_mask(np.ones(cam.image_size, bool))
+    assert (narrow.valid_mask() <= v).all() and narrow.pixel_rays()[1].sum() < ok.sum()
+    assert len(calls) == 1
+    # the results are the caller's: writing into them leaves the shared solve alone
+    rays[...] = 7.0
+    ok[...] = False
+    v[...] = False
+    assert np.array_equal(cam.pixel_rays()[1].numpy(), cam.valid_mask()) and cam.valid_mask().any()
+    assert torch.equal(cam.pixel_rays()[0].to(torch.float32), rays32) and len(calls) == 1
+    # a fresh camera with the same parameters solves again
+    fisheye190().scaled(0.25).valid_mask()
+    assert len(calls) == 2
+
+
+@pytest.mark.parametrize("name", ["opencv", "fisheye", "mei", "erp", "pinhole"])
+def test_unproject_odd_pixels(name):
+    # non-finite pixels are invalid; far ones (beyond the start tables) are valid only where they re-project
+    cam = CAMERAS[name]()
+    cx, cy = cam.principal_point
+    xy = np.array([[np.nan, 1.0], [1.0, np.inf], [-np.inf, -np.inf], [cx, cy], [-0.5, -0.5],
+                   [cam.width - 0.5, cam.height - 0.5], [1e5, -1e5], [-3e4, 5.0]])
+    if name != "pinhole":  # a pinhole's ray of a pixel near 1e300 underflows (no iterative check there)
+        xy = np.concatenate([xy, [[1e300, 1e300], [-1e300, 5.0]]])
+    for dtype in (np.float64, np.float32):
+        with np.errstate(over="ignore"):
+            pixels = xy.astype(dtype)
+        with np.errstate(all="raise"):  # no numpy warning escapes
+            rays, ok = cam.unproject(pixels)
+        assert rays.dtype == dtype and np.isfinite(rays).all() and not ok[:3].any() and ok[3]
+        assert np.all(rays[~ok] == (0.0, 0.0, 1.0))
+        if name != "erp":
+            np.testing.assert_allclose(rays[3], (0.0, 0.0, 1.0), atol=1e-6)
+        if cam._iterative:
+            back, ok2 = cam.project(rays[ok])
+            assert ok2.all() and np.linalg.norm(back - pixels[ok], axis=-1).max() < (1e-6 if dtype == np.float64 else 1e-3)
+    empty, none = cam.unproject(np.zeros((0, 2)))
+    assert empty.shape == (0, 3) and none.shape == (0,)
+    assert cam.project(np.zeros((2, 0, 3)))[0].shape == (2, 0, 2)
+
+
 # ------------------------------------------------------------------------------------------------ bad input
 
 

@@ -334,15 +334,6 @@ def test_one_K_for_many_images_and_K_overrides_a_manifest(tmp_path):
     assert summary["K"] == K and [e["K"] for e in summary["images"]] == [K, K]
 
 
-def test_non_pinhole_cameras_are_refused(tmp_path, capsys):
-    mei = {"model": "mei", "width": 288, "height": 96, "fx": 100, "fy": 100, "cx": 143.5, "cy": 47.5, "xi": 2.2}
-    folder = _manifest_folder(tmp_path, [{"image": "a.png", "depth_kind": "distance", "camera": mei}])
-    for extra in ([], ["--K", "150,150,143.5,47.5"]):
-        assert main(["predict", str(folder), *extra, "--model", ORACLE, "--out", str(tmp_path / "o")]) == 2
-        err = capsys.readouterr().err
-        assert "camera model 'mei' is not supported yet: only pinhole" in err and "Traceback" not in err
-
-
 def test_a_bad_manifest_names_the_entry_and_key(tmp_path, capsys):
     folder = _manifest_folder(tmp_path, [{"image": "a.png", "K": K_A}, {"image": "b.png", "K": [[1, 2, 3]]}])
     assert main(["predict", str(folder), "--model", ORACLE, "--out", str(tmp_path / "o")]) == 2
@@ -404,12 +395,28 @@ def test_help_shows_every_default_and_no_markup(capsys):
     assert "``" not in top and "--version" in top
     assert main(["predict", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    for fragment in ("(default: warp)", "(default: auto)", "(default: 1)", "(default: 0.0)", "(default: outputs/predict)",
-                     "(default: 02)", "--manifest FILE", "--glob PATTERN", "current directory is on the import path"):
+    for fragment in ("(default: warp)", "(default: auto)", "(default: 1)", "(default: outputs/predict)",
+                     "default 02", "--manifest FILE", "--glob PATTERN", "current directory is on the import path",
+                     "--camera FILE", "--colmap CAMERAS.TXT:ID", "<stem>.camera.json", "<stem>.camera.yaml",
+                     "{warp,crop,full,undistort}", "--depth-kind {z,distance}", "(default: 0,1,0)",
+                     "(default: 120.0)", "default: 0 for pinhole cameras, 0.25 for others"):
         assert fragment in text, fragment
     assert main(["eval", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "(default: full,crop,warp)" in text and "(default: 80.0)" in text
+    assert "default: full,crop,warp, or full,undistort,warp where the data has non-pinhole cameras" in text
+    assert "(default: 80.0)" in text
+    assert main(["demo", "--help"]) == 0
+    assert "{pinhole,fisheye,panorama}" in capsys.readouterr().out
+
+
+def test_the_help_defaults_are_the_core_defaults():
+    from patchwrap.cli import FOV_PADDING, UNDISTORT_FOV_DEG, build_parser
+    from patchwrap.fov import DEFAULT_FOV_PADDING, DEFAULT_UNDISTORT_FOV
+    from patchwrap.geometry import DEFAULT_DOWN
+
+    assert UNDISTORT_FOV_DEG == DEFAULT_UNDISTORT_FOV and FOV_PADDING == DEFAULT_FOV_PADDING
+    args = build_parser().parse_args(["predict", "--demo", "--model", ORACLE])
+    assert args.down == DEFAULT_DOWN and args.padding is None and args.depth_kind is None
 
 
 def test_help_imports_neither_torch_nor_numpy_from_the_cli():
@@ -450,3 +457,296 @@ def test_a_K_of_another_image_and_a_file_that_is_no_checkpoint_are_usage_errors(
     assert main(["predict", *common, "--K", "721.5,721.5,4.5,4.5", "--adapter", "baseline",
                  "--checkpoint", str(text)]) == 2
     assert "--checkpoint: not a checkpoint (.pth/.safetensors) file" in capsys.readouterr().err
+
+
+# --- issue 12: any source camera (--camera FILE, --colmap FILE:ID, camera files beside images, camera manifests) ---
+
+FISHEYE_BLOCK = {"model": "opencv_fisheye", "width": 128, "height": 128, "fx": 37.5, "fy": 37.5, "cx": 63.5,
+                 "cy": 63.5, "k1": 0.02, "k2": -0.003, "k3": 0.0, "k4": 0.0, "max_angle_deg": 95.0}
+
+
+def _fisheye():
+    """A 190-degree Kannala-Brandt fisheye, scaled to 128 x 128 (a small camera keeps the tests fast)."""
+    import math
+
+    from patchwrap.cameras import Fisheye
+
+    return Fisheye(fx=300.0, fy=300.0, cx=511.5, cy=511.5, k1=0.02, k2=-0.003, width=1024, height=1024,
+                   max_angle=math.radians(95.0)).scaled(0.125)
+
+
+def _mei():
+    """KITTI-360's image_02 (MEI, xi 2.21, image circle 100 degrees), scaled to 140 x 140."""
+    from patchwrap.cameras import camera_from_dict
+
+    return camera_from_dict({"model": "mei", "width": 1400, "height": 1400, "fx": 1336.322, "fy": 1335.788,
+                             "cx": 716.943, "cy": 705.765, "xi": 2.2134, "k1": 0.0168, "k2": 1.6549, "p1": 0.00042,
+                             "p2": 0.00042, "max_angle_deg": 100.0}).scaled(0.1)
+
+
+def _render_png(path, camera, bits=16):
+    """The analytic scene seen by ``camera`` as an RGB PNG (16 bits: the distance oracle reads the red channel,
+    which 8 bits would round to 0.25 m); returns its exact distance and z-depth."""
+    from patchwrap.synthetic import render_scene
+
+    image, distance = render_scene(camera.image_size, camera, "distance")
+    rgb = image.permute(1, 2, 0).numpy().astype(np.float64)
+    top = 65535 if bits == 16 else 255
+    pixels = np.round(rgb * top).astype(np.uint16 if bits == 16 else np.uint8)
+    assert cv2.imwrite(str(path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
+    return distance.numpy(), render_scene(camera.image_size, camera, "z")[1].numpy()
+
+
+def _rel_error(depth, truth):
+    ok = (depth > 0) & (truth > 0)
+    return np.abs(depth[ok] - truth[ok]) / truth[ok], ok
+
+
+def _one_error_line(capsys):
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("patchwrap: error: ") and "Traceback" not in err, err
+    return lines[0]
+
+
+# "full" runs the oracle on the raw image: it returns 0 where the fisheye sees nothing (masked, with a warning)
+FULL = ["--model", ORACLE, "--method", "full", "--invalid-depth", "mask"]
+
+
+@pytest.mark.filterwarnings("ignore:masking", "ignore:z-depth is undefined")
+@pytest.mark.parametrize("kind", ["default", "distance", "z"])
+def test_a_camera_file_gives_the_exact_depth_of_its_kind(tmp_path, kind, capsys):
+    camera = _fisheye()
+    distance, z = _render_png(tmp_path / "fish.png", camera)
+    (tmp_path / "fish_cam.json").write_text(json.dumps(camera.to_dict()))
+    out = tmp_path / "o"
+    extra = [] if kind == "default" else ["--depth-kind", kind]
+    assert main(["predict", str(tmp_path / "fish.png"), "--camera", str(tmp_path / "fish_cam.json"), *FULL, *extra,
+                 "--out", str(out)]) == 0
+    summary = _summary(out)
+    entry = summary["images"][0]
+    want = "z" if kind == "z" else "distance"  # a fisheye's own kind: distance along the ray
+    assert entry["depth_kind"] == want and summary["depth_kind"] == want
+    assert entry["camera"] == FISHEYE_BLOCK and entry["K"] is None
+    assert entry["camera_source"] == f"--camera {tmp_path / 'fish_cam.json'}"
+    depth = np.load(out / "fish_depth.npy")
+    rel, ok = _rel_error(depth, z if want == "z" else distance)
+    assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 5e-3
+    assert ok.sum() >= 0.95 * ((z if want == "z" else distance) > 0).sum()  # nearly every pixel that sees the scene
+    if want == "z":  # z of rays at and past 90 degrees is undefined: masked
+        past_90 = (distance > 0) & (z <= 0)
+        assert past_90.any() and (depth[past_90] == 0).all()
+    png = cv2.imread(str(out / "fish_depth.png"), cv2.IMREAD_UNCHANGED)
+    assert np.allclose(png[ok] / 256.0, depth[ok], atol=1 / 256)
+    words = {"z": "z-depth", "distance": "distance along each ray"}[want]
+    assert words in capsys.readouterr().out
+
+
+@pytest.mark.filterwarnings("ignore:masking")
+def test_an_8_bit_png_would_not_carry_the_oracle_depth(tmp_path):
+    """What makes the test above able to fail: the 16 bits of the PNG reach the model."""
+    camera = _fisheye()
+    distance, _ = _render_png(tmp_path / "fish.png", camera, bits=8)
+    (tmp_path / "fish_cam.json").write_text(json.dumps(camera.to_dict()))
+    assert main(["predict", str(tmp_path / "fish.png"), "--camera", str(tmp_path / "fish_cam.json"), *FULL,
+                 "--out", str(tmp_path / "o")]) == 0
+    rel, _ = _rel_error(np.load(tmp_path / "o" / "fish_depth.npy"), distance)
+    assert np.median(rel) > 1e-3
+
+
+COLMAP_CAMERAS = """# Camera list with one line of data per camera:
+#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]
+# Number of cameras: 2
+1 PINHOLE 288 96 150 150 144 48
+2 OPENCV_FISHEYE 128 128 37.5 37.5 64 64 0.02 -0.003 0 0
+"""
+
+
+@pytest.mark.filterwarnings("ignore:masking", "ignore:z-depth is undefined")
+def test_a_colmap_camera_with_its_half_pixel_convention(tmp_path, capsys):
+    camera = _fisheye()  # COLMAP's principal point (64, 64) is patchwrap's (63.5, 63.5)
+    _, z = _render_png(tmp_path / "fish.png", camera)
+    _red_image(tmp_path / "wide.png")
+    cams = tmp_path / "cameras.txt"
+    cams.write_text(COLMAP_CAMERAS)
+    out = tmp_path / "o"
+    # z of a fisheye goes through each pixel's ray: a principal point off by half a pixel moves it by ~1%
+    assert main(["predict", str(tmp_path / "fish.png"), "--colmap", f"{cams}:2", *FULL, "--depth-kind", "z",
+                 "--out", str(out)]) == 0
+    entry = _summary(out)["images"][0]
+    assert entry["camera"]["cx"] == 63.5 and entry["camera"]["cy"] == 63.5 and entry["camera"]["model"] == "opencv_fisheye"
+    assert entry["camera_source"] == f"--colmap {cams}:2"
+    rel, _ = _rel_error(np.load(out / "fish_depth.npy"), z)
+    assert np.median(rel) < 1e-3
+    assert main(["predict", str(tmp_path / "wide.png"), "--colmap", f"{cams}:1", "--model", ORACLE, "--method", "full",
+                 "--out", str(tmp_path / "p")]) == 0
+    entry = _summary(tmp_path / "p")["images"][0]
+    assert entry["K"] == [[150.0, 0.0, 143.5], [0.0, 150.0, 47.5], [0.0, 0.0, 1.0]] and entry["depth_kind"] == "z"
+    # a cameras.txt of two cameras as --camera: which one is asked on the command line
+    assert main(["predict", str(tmp_path / "fish.png"), "--camera", str(cams), *FULL, "--out", str(out)]) == 2
+    assert "holds 2 COLMAP cameras (ids 1, 2); choose one with --colmap FILE:ID" in _one_error_line(capsys)
+
+
+@pytest.mark.filterwarnings("ignore:masking")
+def test_a_camera_file_beside_each_image_wins_over_the_command_line(tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    camera = _fisheye()
+    distance, _ = _render_png(frames / "fish.png", camera)
+    import yaml
+
+    (frames / "fish.camera.yaml").write_text(yaml.safe_dump(camera.to_dict()))
+    _red_image(frames / "wide.png", size=(200, 288))  # no camera file: the command line's K
+    out = tmp_path / "o"
+    assert main(["predict", str(frames), "--K", "150,150,143.5,99.5", "--model", ORACLE, "--patch-size", "100x100",
+                 "--out", str(out)]) == 0
+    summary = _summary(out)
+    fish, wide = summary["images"]
+    assert (fish["image"], wide["image"]) == ("fish", "wide")  # the camera file is not taken for an image
+    # nor where a shell glob names it
+    assert main(["predict", *map(str, sorted(frames.iterdir())), "--K", "150,150,143.5,99.5", "--model", ORACLE,
+                 "--method", "full", "--invalid-depth", "mask", "--out", str(tmp_path / "g")]) == 0
+    assert [(e["image"], e["camera"]["model"]) for e in _summary(tmp_path / "g")["images"]] == [
+        ("fish", "opencv_fisheye"), ("wide", "pinhole")]
+    assert fish["camera_source"] == str(frames / "fish.camera.yaml") and fish["camera"] == FISHEYE_BLOCK
+    assert fish["depth_kind"] == "distance" and "opencv_fisheye" in fish["layout"]
+    assert len(fish["patch_directions"]) == len(fish["patch_centers"]) > 1  # warp patches over the field of view
+    assert wide["camera_source"] == "--K" and wide["depth_kind"] == "z"
+    assert wide["K"] == [[150.0, 0.0, 143.5], [0.0, 150.0, 99.5], [0.0, 0.0, 1.0]]
+    assert summary["K"] is None and summary["depth_kind"] is None
+    # warp patches over the field of view: the merged distance is the scene's (the image's own sampling limits it)
+    rel, ok = _rel_error(np.load(out / "fish_depth.npy"), distance)
+    assert np.median(rel) < 1e-2 and ok.sum() >= 0.95 * camera.valid_mask().sum()
+
+
+def test_every_image_needs_a_camera(tmp_path, capsys):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    camera = _fisheye()
+    _render_png(frames / "fish.png", camera)
+    (frames / "fish.camera.json").write_text(json.dumps(camera.to_dict()))
+    _red_image(frames / "wide.png")
+    assert main(["predict", str(frames), "--model", ORACLE, "--out", str(tmp_path / "o")]) == 2
+    line = _one_error_line(capsys)
+    assert "give the camera" in line and "no camera for 1 image: " in line and "wide.png" in line
+    assert "fish.png" not in line
+
+
+def _mei_manifest(tmp_path, **extra):
+    """A folder whose manifest gives a MEI camera block and a valid mask (the lower rows: an ego car)."""
+    folder = tmp_path / "fisheye_data"
+    folder.mkdir()
+    camera = _mei()
+    distance, _ = _render_png(folder / "frame.png", camera)
+    mask = np.full(camera.image_size, 255, np.uint8)
+    mask[110:] = 0
+    cv2.imwrite(str(folder / "valid_mask.png"), mask)
+    cv2.imwrite(str(folder / "depth.png"), np.round(distance * 256).astype(np.uint16))
+    entry = {"image": "frame.png", "depth": "depth.png", "depth_scale": 256.0, "depth_kind": "distance",
+             "valid_mask": "valid_mask.png", "camera": camera.to_dict(), **extra}
+    (folder / "manifest.json").write_text(json.dumps([entry]))
+    return folder, camera, distance, mask > 0
+
+
+def test_a_manifest_with_a_camera_block_and_a_valid_mask(tmp_path):
+    folder, camera, distance, mask = _mei_manifest(tmp_path)
+    out = tmp_path / "o"
+    assert main(["predict", str(folder), "--model", ORACLE, "--patch-size", "100x100", "--out", str(out)]) == 0
+    entry = _summary(out)["images"][0]
+    assert entry["camera"]["model"] == "mei" and entry["depth_kind"] == "distance"
+    assert entry["camera_source"] == str(folder / "manifest.json")
+    depth = np.load(out / "frame_depth.npy")
+    assert (depth[~mask] == 0).all()  # nothing predicted on the ego car
+    rel, ok = _rel_error(depth, distance)
+    seen = camera.with_mask(mask).valid_mask()
+    assert np.median(rel) < 1e-2 and ok.sum() >= 0.95 * seen.sum()
+
+
+@pytest.mark.parametrize("case", ["with --K", "missing file", "size", "unknown model", "yaml", "colmap id",
+                                  "colmap file", "camera beside", "kitti number", "manifest size"])
+def test_bad_cameras_are_one_line_errors_naming_the_argument(tmp_path, capsys, case):
+    camera = _fisheye()
+    _render_png(tmp_path / "fish.png", camera)
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps(camera.to_dict()))
+    image = str(tmp_path / "fish.png")
+    cams = tmp_path / "cameras.txt"
+    cams.write_text(COLMAP_CAMERAS)
+    argv, fragments = {
+        "with --K": ([image, "--camera", str(cam), "--K", "37.5,37.5,63.5,63.5"],
+                     ["--K and --camera both give the camera"]),
+        "missing file": ([image, "--camera", str(tmp_path / "nope.json")], [f"--camera: no file {tmp_path}/nope.json"]),
+        "size": ([str(tmp_path / "wide.png"), "--camera", str(cam)],
+                 [f"--camera {cam}: the camera is for images of 128 x 128 (W x H), but {tmp_path}/wide.png is 288 x 96"]),
+        "unknown model": ([image, "--camera", str(tmp_path / "kb.json")],
+                          ["--camera: ", "kb.json", "'model' must be one of", "'kannala_brandt'"]),
+        "yaml": ([image, "--camera", str(tmp_path / "bad.yaml")], ["--camera: ", "bad.yaml", "is not valid YAML"]),
+        "colmap id": ([image, "--colmap", f"{cams}:7"], ["--colmap: ", "has no COLMAP camera 7 (ids: 1, 2)"]),
+        "colmap file": ([image, "--colmap", f"{tmp_path}/none.txt:1"], ["--colmap: ", "none.txt"]),
+        "camera beside": ([image, "--K", "37.5,37.5,63.5,63.5"], [f"camera file beside {image}: ", "fish.camera.json",
+                                                                  "'model' must be one of"]),
+        "kitti number": ([image, "--camera", "03"], ["--camera: no camera file 03", "KITTI --calib"]),
+        "manifest size": ([str(tmp_path / "data")], ["manifest.json: the camera is for images of 128 x 128 (W x H), "
+                                                     f"but {tmp_path}/data/wide.png is 288 x 96"]),
+    }[case]
+    _red_image(tmp_path / "wide.png")
+    (tmp_path / "kb.json").write_text(json.dumps({**camera.to_dict(), "model": "kannala_brandt"}))
+    (tmp_path / "bad.yaml").write_text("model: opencv_fisheye\nwidth: [128\nheight: 128\n")
+    if case == "camera beside":
+        (tmp_path / "fish.camera.json").write_text(json.dumps({**camera.to_dict(), "model": "fisheye42"}))
+    if case == "manifest size":
+        (tmp_path / "data").mkdir()
+        _red_image(tmp_path / "data" / "wide.png")
+        (tmp_path / "data" / "manifest.json").write_text(json.dumps([{"image": "wide.png",
+                                                                      "camera": camera.to_dict()}]))
+    assert main(["predict", *argv, "--model", ORACLE, "--out", str(tmp_path / "o")]) == 2
+    line = _one_error_line(capsys)
+    for fragment in fragments:
+        assert fragment in line, (fragment, line)
+    assert not (tmp_path / "o" / "fish_depth.npy").exists()
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--down", "0,0,0"], "--down must be X,Y,Z"),
+    (["--down", "0,1"], "--down must be X,Y,Z"),
+    (["--undistort-fov", "180"], "--undistort-fov must be degrees in [1, 179)"),
+    (["--depth-kind", "inverse"], "invalid choice: 'inverse'"),
+])
+def test_bad_camera_options_are_refused(argv, message, capsys, tmp_path):
+    assert main(["predict", "--demo", "--model", ORACLE, *argv, "--out", str(tmp_path / "x")]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_negative_down_and_explicit_padding_still_work(tmp_path):
+    _red_image(tmp_path / "a.png")
+    base = ["predict", str(tmp_path / "a.png"), "--K", "150,150,143.5,47.5", "--model", ORACLE, "--patch-size", "64x96"]
+    assert main([*base, "--out", str(tmp_path / "o")]) == 0
+    assert main([*base, "--padding", "0.3", "--down", "-0.1,1,0", "--out", str(tmp_path / "p")]) == 0
+    plain, padded = _summary(tmp_path / "o")["images"][0], _summary(tmp_path / "p")["images"][0]
+    assert len(padded["patch_centers"]) > len(plain["patch_centers"])  # more overlap: more patches
+
+
+@pytest.mark.filterwarnings("ignore:masking")
+def test_the_demo_scene_through_a_camera_file(tmp_path):
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps(_fisheye().to_dict()))
+    assert main(["predict", "--demo", "--camera", str(cam), *FULL, "--out", str(tmp_path / "o")]) == 0
+    entry = _summary(tmp_path / "o")["images"][0]
+    assert entry["depth_kind"] == "distance" and entry["camera"] == FISHEYE_BLOCK
+    assert entry["abs_rel_vs_exact_depth"]["median"] < 1e-5
+
+
+@pytest.mark.filterwarnings("ignore:masking")
+def test_eval_a_fisheye_manifest_with_warp_full_and_undistort(tmp_path, capsys):
+    folder, _, _, _ = _mei_manifest(tmp_path)
+    out = tmp_path / "eval"
+    assert main(["eval", str(folder), "--model", ORACLE, "--patch-size", "100x100", "--invalid-depth", "mask",
+                 "--figures", "0", "--max-depth", "80", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert sorted(summary["methods"]) == ["full", "undistort", "warp"]  # the default for non-pinhole data
+    row = json.loads((out / "per_image.jsonl").read_text().splitlines()[0])
+    assert "mei" in row["layout"]["warp"] and "undistort" in row["layout"]["undistort"]
+    assert summary["own"]["warp"]["all"]["abs_rel"] < 1e-2
+    capsys.readouterr()
+    assert main(["eval", str(folder), "--model", ORACLE, "--methods", "warp,fisheye", "--out", str(tmp_path / "e")]) == 2
+    assert "--methods must list full, crop, warp and/or undistort, got 'warp,fisheye'" in _one_error_line(capsys)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 
 import cv2
 import numpy as np
@@ -137,3 +139,92 @@ def test_manifest_dataset_reads_every_shared_manifest(name):
     fp = ds.fingerprint()
     assert fp["names"] == [item["name"] for item in ds] == ds.names()
     assert fp["count"] == len(manifest) and fp["root"] == str(folder.resolve()) and len(fp["manifest_sha256"]) == 64
+
+
+# --- issue 12: manifests of any camera ---
+
+@pytest.mark.parametrize("name,model,masked", [("kitti360_fisheye", "mei", True), ("matterport3d_erp", "equirectangular",
+                                                                                    False)])
+def test_manifest_dataset_gives_the_camera_of_non_pinhole_frames(name, model, masked):
+    folder = require_data(name)
+    ds = ManifestDataset(folder)
+    entry = json.loads((folder / "manifest.json").read_text())[0]
+    item = ds[0]
+    camera = item["camera"]
+    assert camera.model == model and "K" not in item and item["depth_kind"] == "distance"
+    assert camera.image_size == item["depth"].shape == item["image"].shape[:2]
+    raw = cv2.imread(str(folder / entry["depth"]), cv2.IMREAD_UNCHANGED) / entry["depth_scale"]
+    valid = camera.valid_mask()
+    assert not item["depth"][~valid].any()  # no ground truth where the camera sees nothing
+    np.testing.assert_allclose(item["depth"][valid], raw[valid], rtol=1e-6)
+    if masked:  # KITTI-360: the ego car of valid_mask.png and the image circle (100 degrees) are removed
+        mask = cv2.imread(str(folder / entry["valid_mask"]), cv2.IMREAD_UNCHANGED) > 0
+        assert camera.mask is not None and np.array_equal(camera.mask, mask)
+        assert valid.sum() < mask.sum() and not valid[~mask].any()
+        assert (raw[~mask] > 0).any()  # the LiDAR did hit the ego car: those points are dropped
+        assert math.isclose(math.degrees(camera.max_angle), 100.0)
+    else:  # the full panorama: every pixel, wrapping at the seam
+        assert camera.mask is None and valid.all() and camera.wraps
+    assert ds.camera(0) is camera  # one camera object per camera block: rays computed once
+    expected = {"camera": entry["camera"], "depth_kind": "distance", "count": 1}
+    if masked:
+        sha = hashlib.sha256((folder / entry["valid_mask"]).read_bytes()).hexdigest()
+        expected.update({"valid_mask": entry["valid_mask"], "valid_mask_sha256": sha})
+    assert ds.fingerprint()["cameras"] == [expected]
+
+
+def _fisheye_folder(tmp_path, mask_rows=4):
+    from patchwrap.cameras import Fisheye
+
+    camera = Fisheye(fx=12.0, fy=12.0, cx=19.5, cy=15.5, k1=0.02, width=40, height=32, max_angle=math.radians(95))
+    for i in range(2):
+        write_rgb(tmp_path / f"f{i}.png", np.full((32, 40, 3), 90 + i, np.uint8))
+        write_u16(tmp_path / f"f{i}_d.png", np.full((32, 40), 2560))  # 10 m everywhere, also outside the circle
+    mask = np.full((32, 40), 255, np.uint8)
+    mask[32 - mask_rows:] = 0
+    assert cv2.imwrite(str(tmp_path / "mask.png"), mask)
+    entries = [{"image": f"f{i}.png", "depth": f"f{i}_d.png", "depth_scale": 256.0, "depth_kind": "distance",
+                "camera": camera.to_dict(), "valid_mask": "mask.png"} for i in range(2)]
+    (tmp_path / "manifest.json").write_text(json.dumps(entries))
+    return camera
+
+
+def test_fisheye_manifest_items_share_one_masked_camera(tmp_path):
+    camera = _fisheye_folder(tmp_path)
+    ds = ManifestDataset(tmp_path)
+    a, b = ds[0], ds[1]
+    assert a["camera"] is b["camera"] and a["camera"].model == "opencv_fisheye" and "K" not in a
+    assert a["camera"].to_dict() == camera.to_dict()
+    sees = camera.valid_mask()
+    assert not sees.all()  # the corners lie outside the 95-degree image circle
+    sees[-4:] = False  # and the mask removes the bottom rows
+    assert np.array_equal(a["depth"] > 0, sees) and np.all(a["depth"][sees] == 10.0)
+    fp = ds.fingerprint()
+    assert fp["cameras"][0]["count"] == 2 and fp["cameras"][0]["camera"]["model"] == "opencv_fisheye"
+    _fisheye_folder(tmp_path, mask_rows=6)  # the same manifest, another mask PNG: another data set
+    assert ManifestDataset(tmp_path).fingerprint()["cameras"] != fp["cameras"]
+
+
+def test_pinhole_manifest_items_carry_a_pinhole_camera_too(tmp_path):
+    write_rgb(tmp_path / "a.png")
+    write_u16(tmp_path / "a_d.png", np.full((4, 6), 256))
+    K = [[5.0, 0, 2.5], [0, 5.0, 1.5], [0, 0, 1]]
+    (tmp_path / "manifest.json").write_text(json.dumps([{"image": "a.png", "depth": "a_d.png", "depth_scale": 256,
+                                                        "K": K}]))
+    item = ManifestDataset(tmp_path)[0]
+    assert item["camera"].model == "pinhole" and item["camera"].image_size == (4, 6) and item["depth_kind"] == "z"
+    np.testing.assert_allclose(item["camera"].pinhole_K(), K)
+    np.testing.assert_allclose(item["K"], K)
+    assert (item["depth"] == 1.0).all()
+
+
+def test_manifest_dataset_refuses_entries_without_depth_and_bad_cameras(tmp_path):
+    from patchwrap.manifest import ManifestError
+
+    (tmp_path / "manifest.json").write_text(json.dumps([{"image": "a.png", "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}]))
+    with pytest.raises(ValueError, match=r"sample 0 \(a.png\) lacks depth, depth_scale"):
+        ManifestDataset(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps([{"image": "a.png", "depth": "d.png", "depth_scale": 1,
+                                                        "camera": {"model": "mei", "width": 4, "height": 4}}]))
+    with pytest.raises(ManifestError, match=r"entry 0 \(a.png\): key 'camera.fx': Field required"):
+        ManifestDataset(tmp_path)

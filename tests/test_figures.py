@@ -151,3 +151,80 @@ def test_a_duck_typed_prediction_is_enough():
                            layout=PatchWrapper(DistanceOracle(), method="full").plan(SIZE, K))
     fig = eval_figure(np.zeros((*SIZE, 3), np.uint8), depth, {"m": pred}, name="x")
     assert fig.panel("error", "m").title.startswith("m error: AbsRel 0.000")
+
+
+# --- issue 12: any camera ---
+
+@pytest.fixture(scope="module")
+def fisheye_scene():
+    """A 64x64 190-degree fisheye (distance ground truth), warp patches planned over its view."""
+    import math
+
+    from patchwrap.cameras import Fisheye
+
+    camera = Fisheye(fx=18.75, fy=18.75, cx=31.5, cy=31.5, k1=0.02, k2=-0.003, width=64, height=64,
+                     max_angle=math.radians(95.0))
+    image, dist = render_scene(camera.image_size, camera, "distance")
+    rgb = (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    pred = PatchWrapper(DistanceOracle(), method="warp", patch_size=(24, 36)).predict(image, camera)
+    return camera, rgb, dist.numpy().astype(np.float32), pred
+
+
+def test_fisheye_patches_are_curved_outlines_and_the_outside_of_the_view_is_hatched(fisheye_scene):
+    from patchwrap.evals.figures import patch_outlines
+
+    camera, rgb, gt, pred = fisheye_scene
+    layout = pred.layout
+    assert layout.is_ray
+    outlines = patch_outlines(layout)
+    assert len(outlines) == len(layout.patches) > 1
+    for runs, (cx, cy) in outlines:
+        pts = np.concatenate(runs)
+        assert len(pts) > 4  # sampled along each side, not four corners
+        assert pts[:, 0].min() - 1 <= cx <= pts[:, 0].max() + 1 and pts[:, 1].min() - 1 <= cy <= pts[:, 1].max() + 1
+    # a side patch's border is not a quadrilateral: some border point lies off the chord of its side's ends
+    runs, _ = max(outlines, key=lambda o: abs(o[1][0] - camera.cx))
+    side = np.concatenate(runs)[:33]
+    a, b = side[0], side[-1]
+    d = b - a
+    off = np.abs(d[0] * (side[:, 1] - a[1]) - d[1] * (side[:, 0] - a[0])) / np.linalg.norm(d)
+    assert off.max() > 0.5
+    fig = eval_figure(rgb, gt, {"warp": pred}, name="fisheye", camera=camera, depth_kind="distance")
+    outside = ~camera.valid_mask()
+    assert outside.sum() > 200  # the corners beyond the image circle
+    image_panel = fig.panel("image")
+    assert image_panel.scale == 5 and image_panel.box[2:] == (320, 320)  # a 64 px image drawn 5x: legible
+    assert fig.crop(image_panel).shape[:2] == (320, 320) and fig.pixels(image_panel).shape[:2] == (64, 64)
+    assert colours(fig.pixels(image_panel)[outside]) == HATCH
+    assert not colours(fig.pixels(image_panel)[~outside]) & HATCH
+    lay = fig.crop(fig.panel("layout", "warp"))
+    assert [c for c in PALETTE if c in colours(lay)] == list(PALETTE[:len(layout.patches)])
+    assert "hatched = outside the view" in fig.panel("image").title and "opencv_fisheye" in fig.panel("image").title
+    assert fig.panel("ground_truth").title.startswith("ground truth distance")
+    assert fig.panel("depth", "warp").colorbar_label.startswith("distance along the ray [m]")
+    assert fig.panel("depth", "warp").title.startswith("warp distance")
+    assert "of the view" in fig.panel("layout", "warp").title
+
+
+def test_predict_figure_of_a_fisheye_outlines_its_patches(fisheye_scene):
+    camera, rgb, _, pred = fisheye_scene
+    fig = render_predict(rgb, np.asarray(pred.depth), np.asarray(pred.valid), pred.layout, depth_kind="distance")
+    panel = fig.panels[0]
+    assert panel.title.startswith("predicted distance (warp") and "hatched = unseen or not predicted" in panel.title
+    assert panel.colorbar_label.startswith("distance along the ray")
+    assert [c for c in PALETTE if c in colours(fig.crop(panel))] == list(PALETTE[:len(pred.layout.patches)])
+
+
+def test_outlines_are_cut_where_they_cross_a_panorama_seam():
+    from patchwrap.evals.figures import _split_at_jumps
+
+    t = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    whole = np.stack([200 + 20 * np.cos(t), 50 + 10 * np.sin(t)], 1)  # a patch centred on x = 200 ...
+    ring = whole % [210, 1000]  # ... in a 210-wide panorama: its right part wraps to the left edge
+    runs = _split_at_jumps(ring, (100, 210))
+    assert len(runs) == 2 and sum(len(r) for r in runs) == len(ring)
+    for r in runs:
+        assert np.abs(np.diff(r[:, 0])).max() < 10  # no stroke across the image
+    assert len(_split_at_jumps(whole - [100, 0], (100, 210))) == 1  # away from the seam: one closed outline
+    quad = np.array([[0.0, 0.0], [200.0, 0.0], [200.0, 90.0], [0.0, 90.0]])
+    assert len(_split_at_jumps(quad, (100, 210))) == 1

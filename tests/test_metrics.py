@@ -123,3 +123,75 @@ def test_bad_input():
         depth_metrics(np.ones((2, 2, 1)), np.ones((2, 2, 1)))
     with pytest.raises(TypeError, match="pred must be"):
         depth_metrics([[1.0]], np.ones((1, 1)))
+
+
+# --- issue 12: like with like (z vs distance) and errors by off-axis angle ---
+
+def _equidistant(size=41, f=10.0, max_deg=110.0):
+    """A Kannala-Brandt fisheye with k = 0: a pixel at radius r from the centre looks theta = r / f off axis."""
+    from patchwrap.cameras import Fisheye
+
+    c = (size - 1) / 2
+    return Fisheye(fx=f, fy=f, cx=c, cy=c, width=size, height=size, max_angle=math.radians(max_deg))
+
+
+def _theta(camera):
+    yy, xx = np.mgrid[: camera.height, : camera.width].astype(np.float64)
+    return np.hypot(xx - camera.cx, yy - camera.cy) / camera.fx
+
+
+def test_distance_to_z_and_back_along_the_fisheye_rays():
+    from patchwrap.evals.metrics import to_depth_kind
+
+    camera = _equidistant()
+    theta = _theta(camera)
+    seen = theta <= math.radians(110)
+    distance = np.where(seen, 10.0 + theta, 0.0).astype(np.float32)  # any field: 10 m on axis
+    z, ok = to_depth_kind(distance, seen, camera, "distance", "z")
+    front = seen & (theta < math.pi / 2 - 1e-6)
+    assert np.array_equal(ok, front)  # z exists only in front of the camera: past 90 degrees not scored
+    np.testing.assert_allclose(z[front], (distance * np.cos(theta))[front], rtol=1e-5)
+    assert not z[~front].any()
+    back, ok_back = to_depth_kind(z, ok, camera, "z", "distance")
+    assert np.array_equal(ok_back, front)
+    np.testing.assert_allclose(back[front], distance[front], rtol=1e-5)
+    same, ok_same = to_depth_kind(distance, None, camera, "distance", "distance")
+    assert np.array_equal(same, distance) and np.array_equal(ok_same, distance > 0)
+    with pytest.raises(ValueError, match="'z' or 'distance'"):
+        to_depth_kind(distance, None, camera, "depth", "z")
+    with pytest.raises(ValueError, match="same size"):
+        to_depth_kind(distance[:-1], None, camera, "distance", "z")
+
+
+def test_like_with_like_scores_a_distance_prediction_against_z_ground_truth():
+    """The true distance, converted to the ground truth's z, scores perfectly; scored as it is, it does not."""
+    from patchwrap.evals.metrics import to_depth_kind
+
+    camera = _equidistant(max_deg=80.0)
+    theta = _theta(camera)
+    seen = camera.valid_mask()
+    distance = np.where(seen, 20.0, 0.0).astype(np.float32)
+    gt_z = np.where(seen, 20.0 * np.cos(theta), 0.0).astype(np.float32)
+    pred, ok = to_depth_kind(distance, seen, camera, "distance", "z")
+    good = depth_metrics(pred, gt_z, ok)
+    assert good["abs_rel"] < 1e-5 and good["d1"] == 1.0 and good["pixels"] == seen.sum()
+    assert depth_metrics(distance, gt_z, seen)["abs_rel"] > 0.2  # 1 / cos(80 deg) - 1 = 4.8 at the rim
+
+
+def test_angle_bins_of_a_fisheye():
+    from patchwrap.evals.metrics import angle_bin_names, angle_bins
+
+    camera = _equidistant(max_deg=95.0)
+    bins = angle_bins(camera)
+    assert list(bins) == ["0-30 deg", "30-60 deg", "60-90 deg", "90-100 deg"]  # 95 degrees: no bin beyond 100
+    deg = np.degrees(_theta(camera))
+    clear = np.all([np.abs(deg - e) > 1e-6 for e in (30, 60, 90, 95)], axis=0)  # away from the edges
+    for name, (a, b) in zip(bins, [(0, 30), (30, 60), (60, 90), (90, 95)]):
+        expected = (deg >= a) & ((deg <= b) if b == 95 else (deg < b))
+        assert np.array_equal(bins[name][clear], expected[clear]), name
+    stack = np.stack(list(bins.values()))
+    assert np.array_equal(stack.sum(0), camera.valid_mask().astype(int))  # a partition of the seen pixels
+    assert angle_bin_names(math.pi) == ["0-30 deg", "30-60 deg", "60-90 deg", "90-100 deg", "100-180 deg"]
+    assert angle_bin_names(math.radians(60)) == ["0-30 deg", "30-60 deg"]
+    by_array = angle_bins(camera.off_axis_angle())
+    assert all(np.array_equal(by_array[k], bins[k]) for k in bins)

@@ -1,16 +1,20 @@
 """The procedural street world: exact z-depth against an independent per-ray tracer, the ground-plane formula,
-determinism, camera presets, the cached data set and the manifest round trip."""
+determinism, camera presets, the cached data set and the manifest round trip; through any camera of
+``patchwrap.cameras`` (fisheye, MEI, panorama): exact distance (re-projection of the hit points, the ground
+plane, the independent tracer), z-depth from it, invalid pixels, orientation, and the pinhole frames unchanged."""
 
 from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from patchwrap.cameras import Camera, Equirectangular, Fisheye, Mei, Pinhole, camera_from_dict
 from patchwrap.evals import world
-from patchwrap.evals.datasets import ManifestDataset
+from patchwrap.evals.datasets import ManifestDataset, read_depth_png
 
 SEED = 12
 
@@ -170,8 +174,14 @@ def test_presets():
     assert math.degrees(hfov) == pytest.approx(120.0, abs=1e-6)
     K[0, 0] = 1.0
     assert world.preset_camera("wide")[1][0, 0] != 1.0
-    with pytest.raises(ValueError, match="kitti.*wide"):
-        world.preset_camera("fisheye")
+    names = ["fisheye190", "kitti", "kitti360", "panorama", "wide"]
+    assert sorted(world.PRESETS) == names
+    for call in (world.preset_camera, world.preset_source_camera, world.StreetWorld, lambda n: world.render_frame(0, n),
+                 lambda n: world.preset_pose(n, 0), lambda n: world.write_manifest("/nonexistent", n, [0])):
+        with pytest.raises(ValueError, match="presets: " + ", ".join(names) + "$"):
+            call("fisheye")
+    with pytest.raises(ValueError, match="preset_source_camera"):
+        world.preset_camera("fisheye190")
 
 
 def test_depth_coverage(kitti_scene):
@@ -211,7 +221,11 @@ def test_street_world_cache(tmp_path, monkeypatch):
 
     monkeypatch.setattr(world, "render_frame", no_render)
     (second,) = list(data)
-    assert set(second) == {"image", "depth", "K", "name"} and second["name"] == "wide_000021"
+    assert set(second) == {"image", "depth", "K", "name", "camera", "depth_kind", "z", "distance", "valid_mask"}
+    assert second["name"] == "wide_000021" and second["depth_kind"] == "z" and second["z"] is second["depth"]
+    assert isinstance(second["camera"], Pinhole) and np.array_equal(second["camera"].numpy(), second["K"])
+    for key in ("distance", "valid_mask"):
+        assert np.array_equal(first[key], second[key]) and first[key].dtype == second[key].dtype
     assert second["image"].dtype == np.uint8 and second["image"].shape == (375, 1242, 3)
     assert second["depth"].dtype == np.float32 and second["depth"].shape == (375, 1242)
     assert second["K"].dtype == np.float64 and second["K"].shape == (3, 3)
@@ -238,3 +252,264 @@ def test_write_manifest_round_trip(tmp_path):
     np.testing.assert_allclose(item["K"], frame["K"])
     assert np.array_equal(item["depth"] > 0, frame["depth"] > 0)
     assert np.abs(item["depth"] - np.minimum(frame["depth"], 255.99)).max() <= 1.0 / 256.0
+
+
+# ------------------------------------------------------------------------------------------------ any camera
+
+#: The non-pinhole presets at small sizes (exact scalings of the presets), with poses that pitch and roll.
+SMALL = {"fisheye190": 0.25, "kitti360": 0.1, "panorama": 0.25}
+TILTED = world.CameraPose(height=1.62, pitch=math.radians(4.0), roll=math.radians(-3.0), x=0.6, z=7.5)
+
+
+@pytest.fixture(scope="module")
+def small_cameras():
+    return {name: world.preset_source_camera(name).scaled(s) for name, s in SMALL.items()}
+
+
+@pytest.fixture(scope="module")
+def camera_casts(small_cameras):
+    """(camera, street, pose, cast, independent world unit rays (H, W, 3), camera unit rays, camera valid)."""
+    out = {}
+    for name, camera in small_cameras.items():
+        for pose_name, pose in (("preset", world.preset_pose(name, SEED)), ("tilted", TILTED)):
+            street = world.make_street(SEED)
+            rays, valid = camera.pixel_rays()
+            rays, valid = rays.numpy(), valid.numpy()
+            R = np.array(_rotation(pose.pitch, pose.roll))
+            out[name, pose_name] = (camera, street, pose, world.cast(street, camera, pose=pose), rays @ R.T, rays, valid)
+    return out
+
+
+def test_pinhole_distance_is_z_times_the_ray_norm(kitti_scene):
+    street, K, size, pose, hit, _ = kitti_scene
+    H, W = size
+    j, i = np.mgrid[0:H, 0:W].astype(np.float64)
+    norm = np.sqrt(((i - K[0, 2]) / K[0, 0]) ** 2 + ((j - K[1, 2]) / K[1, 1]) ** 2 + 1.0)
+    found = np.isfinite(hit["t"])
+    assert 0.5 < found.mean() < 1.0 and hit["valid"].all()
+    np.testing.assert_array_equal(hit["z"], hit["t"])
+    np.testing.assert_allclose(hit["distance"][found], hit["t"][found] * norm[found], rtol=1e-12)
+    assert np.all(np.isinf(hit["distance"][~found]))
+    frame = world.render_frame(SEED, "kitti")
+    assert frame["depth_kind"] == "z" and frame["depth"] is frame["z"]
+    np.testing.assert_allclose(frame["distance"], frame["z"].astype(np.float64) * norm, rtol=1e-6)
+    assert np.array_equal(frame["distance"] > 0, frame["z"] > 0) and frame["valid_mask"].all()
+    _, distance = world.render(street, K, size, pose, depth_kind="distance")
+    np.testing.assert_array_equal(distance, frame["distance"])
+    with pytest.raises(ValueError, match="depth kind 'range'.*z, distance"):
+        world.render(street, K, size, pose, depth_kind="range")
+
+
+def test_pinhole_presets_unchanged_through_a_camera():
+    """The pinhole presets keep their K, render the same through K and through ``Pinhole.from_matrix``, and their
+    z-depth still matches the independent tracer (the module's rays R K^-1 p, no camera object)."""
+    for name in ("kitti", "wide"):
+        size, K = world.preset_camera(name)
+        camera = world.preset_source_camera(name)
+        assert isinstance(camera, Pinhole) and camera.image_size == size and np.array_equal(camera.numpy(), K)
+        frame = world.render_frame(SEED, name)
+        assert np.array_equal(frame["K"], K) and isinstance(frame["camera"], Pinhole)
+        assert np.array_equal(frame["camera"].numpy(), K)
+        street, pose = world.make_street(SEED), world.random_pose(SEED)
+        assert world.preset_pose(name, SEED) == pose
+        # through K and through the Pinhole camera alike (a top-left window of the image keeps it fast); a
+        # pinhole camera is cast as its K: t is the exact z-depth, not distance x r_z
+        window = (150, 400)
+        small = Pinhole.from_matrix(K, image_size=window)
+        image, depth = world.render(street, K, window, pose)
+        assert np.array_equal(image, frame["image"][:150, :400]) and np.array_equal(depth, frame["depth"][:150, :400])
+        image, depth = world.render(street, small, pose=pose)
+        assert np.array_equal(image, frame["image"][:150, :400]) and np.array_equal(depth, frame["depth"][:150, :400])
+        assert np.array_equal(world.cast(street, small, pose=pose)["t"], world.cast(street, K, window, pose)["t"])
+        rng = np.random.default_rng(1)
+        for j, i in zip(rng.integers(0, size[0], 25), rng.integers(0, size[1], 25)):
+            expected = _trace(street, *_ray(K, pose, int(i), int(j)))
+            assert frame["depth"][j, i] == (pytest.approx(expected, rel=1e-6) if math.isfinite(expected) else 0.0)
+
+
+def test_camera_presets():
+    fisheye, mei, erp = (world.preset_source_camera(n) for n in ("fisheye190", "kitti360", "panorama"))
+    assert isinstance(fisheye, Fisheye) and fisheye.image_size == (1024, 1024)
+    assert fisheye.max_angle == pytest.approx(math.radians(95.0), abs=1e-12)
+    assert max(abs(k) for k in (fisheye.k1, fisheye.k2, fisheye.k3, fisheye.k4)) <= 0.05
+    a = np.linspace(0.0, 2.0 * math.pi, 721)
+    theta = fisheye.max_angle
+    rim = np.stack([np.sin(theta) * np.cos(a), np.sin(theta) * np.sin(a), np.full_like(a, np.cos(theta))], -1)
+    xy, ok = fisheye.project(rim)
+    assert ok.all() and fisheye.in_image(xy).all()  # the whole 190-degree circle is in the image
+    assert xy[:, 0].min() < 40 and xy[:, 0].max() > 1024 - 40  # ... and nearly fills it
+    assert isinstance(mei, Mei) and mei.image_size == (1400, 1400) and mei.mask is None
+    assert mei.max_angle == pytest.approx(math.radians(100.0), abs=1e-12) and mei.xi == pytest.approx(2.2134, abs=1e-4)
+    manifest = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti360_fisheye" / "manifest.json"
+    if manifest.is_file():
+        block = json.loads(manifest.read_text())[0]["camera"]
+        assert mei.to_dict() == block
+    assert isinstance(erp, Equirectangular) and erp.image_size == (512, 1024) and erp.wraps
+    for name in ("fisheye190", "kitti360", "panorama"):
+        camera = world.preset_source_camera(name)
+        assert camera.default_depth_kind == "distance" and camera is world.preset_source_camera(name)
+        assert camera_from_dict(camera.to_dict()).to_dict() == camera.to_dict()
+
+
+def test_camera_hit_points_reproject_to_their_pixels(camera_casts):
+    """X = camera ray x distance is the hit point (world point C + distance R r, R from the test's own formula), and
+    it projects through the camera to its own pixel; z = distance r_z, 0 from 90 degrees off axis on."""
+    for (name, pose_name), (camera, _, pose, hit, dirs, rays, valid) in camera_casts.items():
+        found = np.isfinite(hit["distance"])
+        assert np.array_equal(hit["valid"], valid) and np.array_equal(valid, camera.valid_mask())
+        assert not (found & ~valid).any() and found.sum() > 0.4 * valid.sum(), (name, pose_name)
+        np.testing.assert_allclose(hit["dirs"][valid], dirs[valid], atol=1e-12)
+        np.testing.assert_array_equal(hit["t"], hit["distance"])
+        C = np.array([pose.x, -pose.height, pose.z])
+        X = rays[found] * hit["distance"][found][:, None]
+        R = np.array(_rotation(pose.pitch, pose.roll))
+        np.testing.assert_allclose(hit["point"][found], C + X @ R.T, rtol=0, atol=1e-9)
+        xy, ok = camera.project((hit["point"][found] - C) @ R)
+        rows, cols = np.nonzero(found)
+        assert ok.all()
+        err = np.hypot(xy[:, 0] - cols, xy[:, 1] - rows)
+        assert err.max() < 1e-6, (name, pose_name, err.max())
+        rz = rays[..., 2]
+        expected_z = np.where(rz > 0, hit["distance"] * rz, 0.0)
+        np.testing.assert_allclose(hit["z"][found], expected_z[found], rtol=1e-12, atol=0)
+
+
+def test_camera_road_distance_is_the_ground_plane_formula(camera_casts):
+    """A ray hitting the road from height h has distance h / d_y (d the world unit ray)."""
+    for (name, pose_name), (_, _, pose, hit, dirs, _, _) in camera_casts.items():
+        road = np.isin(hit["material"], [world.MATERIALS["road"], world.MATERIALS["marking"]])
+        assert road.sum() > 300, (name, pose_name)
+        np.testing.assert_allclose(hit["distance"][road], pose.height / dirs[road][:, 1], rtol=1e-9)
+
+
+def test_camera_depth_matches_independent_tracer(camera_casts):
+    """Random valid pixels (edges included) against the one-primitive-at-a-time tracer: what culling must keep."""
+    rng = np.random.default_rng(2)
+    for (name, pose_name), (_, street, pose, hit, dirs, _, valid) in camera_casts.items():
+        o = [pose.x, -pose.height, pose.z]
+        candidates = np.argwhere(valid)
+        edges = np.argwhere(valid & (_interior(hit["object"], valid) == 0))
+        picks = np.concatenate([candidates[rng.choice(len(candidates), 40, replace=False)],
+                                edges[rng.choice(len(edges), 40, replace=False)]])
+        for j, i in picks:
+            expected = _trace(street, o, [float(v) for v in dirs[j, i]])
+            got = hit["distance"][j, i]
+            assert got == pytest.approx(expected, rel=1e-9) if math.isfinite(expected) else got == np.inf, \
+                (name, pose_name, i, j)
+
+
+def test_camera_invalid_pixels_and_depth_kinds(small_cameras):
+    street = world.make_street(SEED)
+    for name, camera in small_cameras.items():
+        pose = world.preset_pose(name, SEED)
+        hit = world.cast(street, camera, pose=pose)
+        image, distance = world.render(street, camera, pose=pose)
+        _, z = world.render(street, camera, None, pose, depth_kind="z")
+        assert distance.dtype == z.dtype == np.float32 and image.shape == (*camera.image_size, 3)
+        found = np.isfinite(hit["distance"])
+        np.testing.assert_array_equal(distance, np.where(found, hit["distance"], 0.0).astype(np.float32))
+        np.testing.assert_array_equal(z, np.where(found, hit["z"], 0.0).astype(np.float32))
+        valid = hit["valid"]
+        sky = valid & ~found
+        assert sky.any() and (image[sky] > 0).all()  # sky is seen, and not black
+        if name == "panorama":
+            assert valid.all()
+        else:
+            assert 0.3 < valid.mean() < 0.9
+            assert (image[~valid] == 0).all() and (hit["material"][~valid] == world.MATERIALS["sky"]).all()
+            assert (hit["object"][~valid] == -1).all() and (distance[~valid] == 0).all()
+        beyond = found & (camera.off_axis_angle() >= math.pi / 2)
+        assert (z[beyond] == 0).all() and (distance[beyond] > 0).all()
+        if name != "panorama":
+            assert beyond.sum() > 20, name
+        with pytest.raises(ValueError, match="image size"):
+            world.cast(street, camera, (10, 10), pose)
+
+
+def test_camera_orientation():
+    """Level cameras: forward along the street (the principal point sees the far end), up is up (road below the
+    principal point, sky only above it); the panorama's horizon is its middle row and its longitude seam is
+    seamless; pitch moves the view."""
+    street = world.make_street(SEED)
+    level = world.CameraPose(height=1.6, z=40.0)
+    for name, s in SMALL.items():
+        camera = world.preset_source_camera(name).scaled(s)
+        hit = world.cast(street, camera, pose=level)
+        cx, cy = camera.principal_point
+        rows = np.nonzero(np.isin(hit["material"], [world.MATERIALS["road"], world.MATERIALS["marking"]]))[0]
+        sky = hit["valid"] & (hit["object"] < 0)
+        below = hit["valid"] & (np.arange(sky.shape[0]) > cy + 1)[:, None]
+        assert rows.min() > cy and np.nonzero(sky)[0].min() < cy - 5, name
+        assert (sky & below).sum() < 0.01 * below.sum(), name  # sky below the horizon only in slivers (side gaps)
+        assert hit["distance"][round(cy), round(cx)] > 100.0, name
+        up = world.cast(street, camera, pose=world.CameraPose(height=1.6, pitch=math.radians(10.0)))
+        assert (up["object"] < 0).sum() > (hit["object"] < 0).sum(), name
+    pano = world.preset_source_camera("panorama")
+    for seed in (1_000_003,):
+        frame = world.render_frame(seed, "panorama")
+        H, W = pano.image_size
+        pose = world.preset_pose("panorama", seed)
+        assert pose.pitch == pose.roll == 0.0 and 1.5 <= pose.height <= 1.8 and 30.0 <= pose.z <= 80.0
+        road = np.isin(world.cast(world.make_street(seed), pano.scaled(0.25), pose=pose)["material"],
+                       [world.MATERIALS["road"], world.MATERIALS["marking"]])
+        assert np.nonzero(road)[0].min() >= road.shape[0] // 2
+        assert (frame["depth"][H // 2:] > 0).mean() > 0.97  # below the horizon: the street all round
+        seam = np.abs(frame["image"][:, 0].astype(int) - frame["image"][:, -1].astype(int)).mean()
+        step = np.abs(frame["image"][:, 0].astype(int) - frame["image"][:, 1].astype(int)).mean()
+        assert seam < 2.0 * step + 1.0
+
+
+def test_panorama_pose_is_clear_of_every_box():
+    for seed in range(20):
+        s, pose = world.make_street(seed), world.preset_pose("panorama", seed)
+        C = np.array([pose.x, -pose.height, pose.z])
+        assert not np.any(np.all((s.boxes[:, :3] - 0.5 < C) & (C < s.boxes[:, 3:] + 0.5), axis=1))
+        assert world.preset_pose("fisheye190", seed) == world.preset_pose("kitti360", seed) == world.random_pose(seed)
+
+
+def test_camera_frames_cache_and_manifest(tmp_path, monkeypatch):
+    data = world.StreetWorld("panorama", seeds=[21], cache_dir=tmp_path / "cache")
+    first = data[0]
+    assert set(first) == {"image", "depth", "name", "camera", "depth_kind", "z", "distance", "valid_mask"}
+    assert first["depth_kind"] == "distance" and first["depth"] is first["distance"] and first["name"] == "panorama_000021"
+    assert first["camera"] is world.preset_source_camera("panorama")
+    manifest = world.write_manifest(tmp_path / "out", "panorama", [21])
+    monkeypatch.setattr(world, "render_frame", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rendered again")))
+    second = data[0]
+    for key in ("image", "depth", "z", "distance", "valid_mask"):
+        assert np.array_equal(first[key], second[key]) and first[key].dtype == second[key].dtype
+    assert second["camera"] is first["camera"] and second["depth_kind"] == "distance"
+    (entry,) = json.loads(manifest.read_text())
+    assert entry["depth_kind"] == "distance" and entry["valid_mask"] == "panorama_000021_valid.png"
+    assert camera_from_dict(entry["camera"]).to_dict() == first["camera"].to_dict() and "K" not in entry
+    depth = read_depth_png(tmp_path / "out" / entry["depth"], entry["depth_scale"])
+    assert np.abs(depth - np.minimum(first["distance"], 255.99)).max() <= 1.0 / 256.0
+    assert isinstance(first["camera"], Camera)
+
+
+def test_old_cache_files_are_rendered_again(tmp_path):
+    frame = world.render_frame(21, "wide")
+    (tmp_path / "c").mkdir()
+    np.savez(tmp_path / "c" / "wide_000021.npz", image=frame["image"] * 0, depth=frame["depth"], K=frame["K"],
+             name=np.array(frame["name"]))
+    item = world.StreetWorld("wide", seeds=[21], cache_dir=tmp_path / "c")[0]
+    assert np.array_equal(item["image"], frame["image"]) and "distance" in item
+    with np.load(tmp_path / "c" / "wide_000021.npz") as z:
+        assert "camera" in z.files and np.array_equal(z["image"], frame["image"])
+
+
+def test_culling_keeps_every_hit(monkeypatch):
+    """The tile culling of general cameras changes nothing: the same cast with every tile tested on every primitive."""
+    street = world.make_street(SEED)
+    tiny = {name: world.preset_source_camera(name).scaled(s) for name, s in
+            (("fisheye190", 0.125), ("kitti360", 0.05), ("panorama", 0.125))}
+    poses = {(name, p): pose for name in tiny for p, pose in (("preset", world.preset_pose(name, SEED)), ("tilted", TILTED))}
+    culled = {key: world.cast(street, tiny[key[0]], pose=pose) for key, pose in poses.items()}
+    monkeypatch.setattr(world, "_TILE", 3)  # fine tiles: tight bounds, where a culling slip shows
+    culled_fine = {key: world.cast(street, tiny[key[0]], pose=pose) for key, pose in poses.items()}
+    monkeypatch.setattr(world._Tiles, "select", lambda self, bound: np.arange(len(self.ids)))
+    for (name, p), hit in culled.items():
+        full = world.cast(street, tiny[name], pose=poses[name, p])
+        for key in ("object", "distance", "normal", "material"):
+            assert np.array_equal(hit[key], full[key]), (name, p, key)
+            assert np.array_equal(culled_fine[name, p][key], full[key]), (name, p, key, "fine tiles")
