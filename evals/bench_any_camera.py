@@ -2,8 +2,9 @@
 
 ``python -m patchwrap.evals.bench_any_camera [--repeats 3]`` prints, per camera, the median of: a cold plan (a new
 wrapper and a new camera object: the camera's rays, the field-of-view search), a cached plan (the layout from the
-wrapper's cache), and a predict of the distance oracle (``patchwrap.synthetic``: the pipeline's own cost,
-extraction, merge and depth kinds, with a model that costs almost nothing). The variants are interleaved
+wrapper's cache), and two predicts of the distance oracle (``patchwrap.synthetic``: the pipeline's own cost,
+extraction, merge and depth kinds, with a model that costs almost nothing): the first builds the layout's ray
+maps, the later one reads them. The variants are interleaved
 within each repeat, so the ratios hold on a shared machine even where the absolute times do not.
 """
 
@@ -56,7 +57,8 @@ def main(argv: list[str] | None = None) -> None:
     for name, make in CAMERAS.items():
         camera, size = make()
         images[name] = render_scene(size, camera)[0]
-    times: dict[str, dict[str, list[float]]] = {n: {"cold": [], "cached": [], "predict": []} for n in CAMERAS}
+    times: dict[str, dict[str, list[float]]] = {n: {"cold": [], "cached": [], "predict": [], "again": []}
+                                                for n in CAMERAS}
     patches: dict[str, str] = {}
     for _ in range(args.repeats):
         for name, make in CAMERAS.items():
@@ -65,14 +67,16 @@ def main(argv: list[str] | None = None) -> None:
             times[name]["cold"].append(_time(wrapper.plan, size, camera))
             times[name]["cached"].append(_time(wrapper.plan, size, camera))
             times[name]["predict"].append(_time(wrapper.predict, images[name], camera))
+            times[name]["again"].append(_time(wrapper.predict, images[name], camera))
             patches[name] = wrapper.plan(size, camera).describe()
-    base = statistics.median(times["pinhole KITTI 375x1242"]["predict"])
+    base = {k: statistics.median(times["pinhole KITTI 375x1242"][k]) for k in ("predict", "again")}
     print(f"median of {args.repeats} interleaved repeats, {torch.get_num_threads()} torch threads")
-    print(f"{'camera':34s} {'cold plan':>10s} {'cached plan':>12s} {'predict':>9s} {'predict / pinhole':>18s}")
+    print(f"{'camera':34s} {'cold plan':>10s} {'cached plan':>12s} {'1st predict':>12s} {'later predict':>14s} "
+          f"{'vs pinhole':>11s}")
     for name in CAMERAS:
         t = {k: statistics.median(v) for k, v in times[name].items()}
-        print(f"{name:34s} {t['cold']:9.3f}s {1000 * t['cached']:10.2f}ms {t['predict']:8.3f}s "
-              f"{t['predict'] / base:17.1f}x")
+        print(f"{name:34s} {t['cold']:9.3f}s {1000 * t['cached']:10.2f}ms {t['predict']:11.3f}s {t['again']:13.3f}s "
+              f"{t['again'] / base['again']:10.1f}x")
     for name in CAMERAS:
         print(f"  {name}: {patches[name]}")
 

@@ -525,7 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm = sub.add_parser("demo", help="the bundled street-world model on an unseen world frame: full vs crop vs "
                                      "warp on a 120-degree pinhole camera, or full vs undistort vs warp on a fisheye "
                                      "or a panorama; metrics and a figure", formatter_class=_Formatter)
-    dm.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
+    dm.add_argument("--out", type=Path, default=None,
+                    help="output folder (default: outputs/demo, or outputs/demo_fisheye / outputs/demo_panorama)")
     dm.add_argument("--frame", type=int, default=0, help="which held-out world frame (0, 1, ...)")
     dm.add_argument("--camera", choices=DEMO_CAMERAS, default="pinhole",
                     help="the camera of the frame: the 120-degree pinhole camera the model was trained on, a "
@@ -1025,10 +1026,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
             # the pinhole demo as it always ran; another camera is run_demo's camera= (evals.demo, issue 12)
             options = {} if args.camera == "pinhole" else {"camera": args.camera}
+            if args.out is None:
+                args.out = Path("outputs/demo" if args.camera == "pinhole" else f"outputs/demo_{args.camera}")
             summary = run_demo(args.out, seed_index=args.frame, **options)
             print(summary["report"])
             print(f"frame {summary['frame']} in {summary['seconds']:.1f} s; wrote {args.out}/report.md, summary.json, "
-                  "per_image.csv, figure_000.png")
+                  f"per_image.csv, figure_000_{summary['frame']}.png")
             return 0
         if args.command == "finetune":
             from patchwrap.finetune import ConfigError, train
