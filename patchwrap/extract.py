@@ -269,25 +269,36 @@ def _splat_rays(rho: torch.Tensor, layout: PatchLayout) -> DepthPatches:
     keep = valid & (rho > 0)
     r = rays[keep]
     d = rho[keep]
-    N = len(layout)
-    out = torch.zeros((N, h, w), dtype=torch.float32, device=rho.device)
-    in_patch = torch.zeros(N, dtype=torch.long)
-    kept = torch.zeros(N, dtype=torch.long)
+    out = torch.zeros((len(layout), h, w), dtype=torch.float32, device=rho.device)
+    counts = []
     for i, p in enumerate(layout.patches):
         q = r @ torch.as_tensor(p.R, dtype=torch.float64, device=rho.device).T
         qz = q[:, 2]
-        front = qz > 0
-        safe = torch.where(front, qz, torch.ones_like(qz))
-        u = torch.floor(p.K[0, 0] * q[:, 0] / safe + p.K[0, 2] + 0.5)
-        v = torch.floor(p.K[1, 1] * q[:, 1] / safe + p.K[1, 2] + 0.5)
-        hit = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        flat = (v[hit] * w + u[hit]).long()
-        buf = torch.full((h * w,), float("inf"), dtype=torch.float64, device=rho.device)
-        buf.scatter_reduce_(0, flat, d[hit] * qz[hit], reduce="amin")
-        filled = torch.isfinite(buf)
-        in_patch[i] = int(hit.sum())
-        kept[i] = int(filled.sum())
-        out[i] = torch.where(filled, buf, torch.zeros_like(buf)).reshape(h, w).float()
+        safe = torch.where(qz > 0, qz, torch.ones_like(qz))
+        u = p.K[0, 0] * q[:, 0] / safe + p.K[0, 2]
+        v = p.K[1, 1] * q[:, 1] / safe + p.K[1, 2]
+        counts.append(_splat_nearest(out[i], u, v, qz > 0, d * qz))
+    return _splat_result(out, counts)
+
+
+def _splat_nearest(out: torch.Tensor, u: torch.Tensor, v: torch.Tensor, front: torch.Tensor,
+                   z: torch.Tensor) -> tuple[int, int]:
+    """Write the depths ``z`` of points at continuous patch coordinates (u, v) into ``out`` (h, w) at their nearest
+    patch pixel, the nearest depth winning; returns (points in the patch, pixels filled)."""
+    h, w = out.shape
+    u = torch.floor(u + 0.5)
+    v = torch.floor(v + 0.5)
+    hit = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    buf = torch.full((h * w,), float("inf"), dtype=torch.float64, device=out.device)
+    buf.scatter_reduce_(0, (v[hit] * w + u[hit]).long(), z[hit].double(), reduce="amin")
+    filled = torch.isfinite(buf)
+    out.copy_(torch.where(filled, buf, torch.zeros_like(buf)).reshape(h, w).to(out.dtype))
+    return int(hit.sum()), int(filled.sum())
+
+
+def _splat_result(out: torch.Tensor, counts: list[tuple[int, int]]) -> DepthPatches:
+    in_patch = torch.tensor([c[0] for c in counts], dtype=torch.long)
+    kept = torch.tensor([c[1] for c in counts], dtype=torch.long)
     return DepthPatches(out, in_patch, kept, in_patch - kept)
 
 
@@ -313,25 +324,13 @@ def _splat_depth(z_img: torch.Tensor, layout: PatchLayout) -> DepthPatches:
     ys, xs = torch.nonzero(z_img > 0, as_tuple=True)
     z = z_img[ys, xs].double()
     pts = torch.stack((xs.double(), ys.double(), torch.ones_like(z)), 1)
-    N = len(layout)
-    out = torch.zeros((N, h, w), dtype=z_img.dtype, device=z_img.device)
-    in_patch = torch.zeros(N, dtype=torch.long)
-    kept = torch.zeros(N, dtype=torch.long)
+    out = torch.zeros((len(layout), h, w), dtype=z_img.dtype, device=z_img.device)
+    counts = []
     for i, p in enumerate(layout.patches):
         q = pts @ torch.as_tensor(p.H, dtype=torch.float64, device=z_img.device).T
         r_z = q[:, 2]
-        front = r_z > 0
-        u = torch.floor(q[:, 0] / r_z + 0.5)
-        v = torch.floor(q[:, 1] / r_z + 0.5)
-        hit = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        flat = (v[hit] * w + u[hit]).long()
-        buf = torch.full((h * w,), float("inf"), dtype=torch.float64, device=z_img.device)
-        buf.scatter_reduce_(0, flat, z[hit] * r_z[hit], reduce="amin")
-        filled = torch.isfinite(buf)
-        in_patch[i] = int(hit.sum())
-        kept[i] = int(filled.sum())
-        out[i] = torch.where(filled, buf, torch.zeros_like(buf)).reshape(h, w).to(z_img.dtype)
-    return DepthPatches(out, in_patch, kept, in_patch - kept)
+        counts.append(_splat_nearest(out[i], q[:, 0] / r_z, q[:, 1] / r_z, r_z > 0, z * r_z))
+    return _splat_result(out, counts)
 
 
 def _sample_depth(z_img: torch.Tensor, layout: PatchLayout) -> DepthPatches:
