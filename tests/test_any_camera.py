@@ -251,3 +251,19 @@ def test_dense_distance_round_trip_on_the_matterport_panorama():
     rel = np.abs(merged.depth.numpy()[v] - depth[v]) / depth[v]
     assert v.sum() > 0.5 * smooth.sum()
     assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 1e-2
+
+
+def test_field_of_view_planning_is_deterministic_and_cached_per_camera():
+    camera = FISHEYE_190.scaled(0.25)
+    twin = camera_from_dict(camera.to_dict())
+    a = plan_layout(camera.image_size, camera)
+    b = plan_layout(twin.image_size, twin)
+    assert len(a) == len(b)
+    for p, q in zip(a.patches, b.patches):
+        np.testing.assert_array_equal(p.R, q.R)
+        assert p.size == q.size and p.focal == q.focal
+    wrapper = PatchWrapper(DistanceOracle())
+    first = wrapper.plan(camera.image_size, camera)
+    assert wrapper.plan(twin.image_size, twin) is first
+    moved = camera_from_dict({**camera.to_dict(), "k1": camera.k1 + 1e-3})
+    assert wrapper.plan(moved.image_size, moved) is not first
