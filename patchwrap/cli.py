@@ -692,12 +692,15 @@ def _wrapper(args: argparse.Namespace) -> PatchWrapper:
     return wrapper
 
 
-def _save(out: Path, stem: str, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray, layout) -> int:
+def _save(out: Path, stem: str, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray, layout,
+          depth_kind: str = "z") -> int:
     write_npy(out / f"{stem}_depth.npy", depth.astype(np.float32))
     clipped = write_depth_png(out / f"{stem}_depth.png", depth)
     from patchwrap.evals.figures import predict_figure
 
-    write_image(out / f"{stem}_color.png", predict_figure(rgb, depth, valid, layout, title=f"{stem}: predicted depth"))
+    what = "predicted distance along each ray" if depth_kind == "distance" else "predicted depth"
+    write_image(out / f"{stem}_color.png", predict_figure(rgb, depth, valid, layout, title=f"{stem}: {what}",
+                                                         depth_kind=depth_kind))
     return clipped
 
 
@@ -963,7 +966,7 @@ def run_predict(args: argparse.Namespace) -> dict:
         seconds = time.perf_counter() - t0
         depth = np.asarray(pred.depth.cpu() if torch.is_tensor(pred.depth) else pred.depth)
         valid = np.asarray(pred.valid.cpu() if torch.is_tensor(pred.valid) else pred.valid)
-        clipped = _save(args.out, stem, rgb, depth, valid, pred.layout)
+        clipped = _save(args.out, stem, rgb, depth, valid, pred.layout, pred.depth_kind)
         K, camera_dict = _camera_record(camera, size)
         entry = {"image": stem, "K": K, "camera": camera_dict, "camera_source": label, "depth_kind": pred.depth_kind,
                  "layout": pred.layout.describe(), "valid_fraction": float(valid.mean()),
