@@ -7,7 +7,9 @@ K, R, H float64 3x3 with R = R_patch_from_image and H = K_patch R K_image^-1 (im
 from __future__ import annotations
 
 import math
+import threading
 import warnings
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, Optional, Union
@@ -185,8 +187,30 @@ def _admissible(K_image: np.ndarray, image_size: tuple[int, int], centers: np.nd
     return 1.0 - inside.mean(axis=1) <= padding + 1e-9
 
 
+#: ``_interval`` results by (K, image size, shape, padding, line): a plan asks for the same column and rows many
+#: times (the row search, every spread of several rows), and the answer depends on nothing else.
+_INTERVALS: OrderedDict[tuple, Optional[tuple[float, float]]] = OrderedDict()
+_INTERVALS_LOCK = threading.Lock()
+_INTERVALS_SIZE = 4096
+
+
 def _interval(K_image, image_size, shape, padding, *, along: Literal["x", "y"], at: float) -> Optional[tuple[float, float]]:
-    """The admissible range of centres along a row (along="x", y = at) or a column (x = at)."""
+    """The admissible range of centres along a row (along="x", y = at) or a column (x = at), memoised."""
+    key = (np.asarray(K_image, np.float64).tobytes(), tuple(image_size), shape, float(padding), along, float(at))
+    with _INTERVALS_LOCK:
+        if key in _INTERVALS:
+            _INTERVALS.move_to_end(key)
+            return _INTERVALS[key]
+    value = _solve_interval(K_image, image_size, shape, padding, along=along, at=at)
+    with _INTERVALS_LOCK:
+        _INTERVALS[key] = value
+        while len(_INTERVALS) > _INTERVALS_SIZE:
+            _INTERVALS.popitem(last=False)
+    return value
+
+
+def _solve_interval(K_image, image_size, shape, padding, *, along: Literal["x", "y"], at: float
+                    ) -> Optional[tuple[float, float]]:
     H_img, W_img = image_size
     extent = W_img if along == "x" else H_img
     s = np.linspace(-0.5, extent - 0.5, _ROW_SAMPLES)
