@@ -21,7 +21,6 @@ number of ``DataLoader`` workers.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -33,6 +32,7 @@ import torch
 
 from patchwrap.camera import Intrinsics
 from patchwrap.cameras import Camera, as_camera
+from patchwrap.depth_kinds import camera_cache_key
 from patchwrap.extract import extract_depth, extract_patch_batch
 from patchwrap.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
 from patchwrap.geometry import DEFAULT_DOWN, Rotation
@@ -79,25 +79,10 @@ class _Source:
     name: str
 
 
-@dataclass(frozen=True, eq=False)
-class _CameraGeometry:
-    """Per-camera work done once: the shared camera instance (its ``valid_mask`` is computed once, on it), and
-    the source rays and validity that ``patchwrap.ray_maps.source_rays`` would compute for every layout."""
-
-    camera: Camera
-    valid: np.ndarray
-    rays: torch.Tensor
-    rays_valid: torch.Tensor
-
-
 def _camera_key(camera: Camera) -> tuple:
-    """A content key: the model's parameters, size and max_angle, and a digest of the mask."""
-    d = camera.to_dict()
-    mask = None
-    if camera.mask is not None:
-        m = np.ascontiguousarray(np.asarray(camera.mask, bool))
-        mask = (m.shape, hashlib.blake2b(np.packbits(m).tobytes(), digest_size=16).hexdigest())
-    return (type(camera).__name__, tuple(sorted((k, repr(v)) for k, v in d.items())), repr(camera.max_angle), mask)
+    """A content key (``patchwrap.depth_kinds.camera_cache_key``, exact): two equal cameras share one instance."""
+    exact, arrays = camera_cache_key(camera)
+    return exact, tuple(a.tobytes() for a in arrays)
 
 
 class PatchDataset(torch.utils.data.Dataset):
@@ -187,7 +172,7 @@ class PatchDataset(torch.utils.data.Dataset):
         self.epoch = 0
         self._cache: OrderedDict[int, _Source] = OrderedDict()
         self._cache_size = cache_size
-        self._cameras: OrderedDict[tuple, _CameraGeometry] = OrderedDict()
+        self._cameras: OrderedDict[tuple, Camera] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self.dataset) * self.patches_per_image
@@ -196,19 +181,18 @@ class PatchDataset(torch.utils.data.Dataset):
         """Draw the patches of ``epoch`` (call before each epoch, like ``DistributedSampler.set_epoch``)."""
         self.epoch = int(epoch)
 
-    def _geometry(self, camera: Camera) -> _CameraGeometry:
-        """The per-camera work, once per camera content (the ``_CAMERA_CACHE`` most recent cameras kept)."""
+    def _shared_camera(self, camera: Camera) -> Camera:
+        """One instance per camera content (the ``_CAMERA_CACHE`` most recent kept): a reader that builds a new
+        camera object on every read still pays for its valid pixels and rays once (``patchwrap.ray_maps`` keeps
+        them on the camera)."""
         key = _camera_key(camera)
         if key in self._cameras:
             self._cameras.move_to_end(key)
             return self._cameras[key]
-        valid = camera.valid_mask()
-        rays, ok = camera.pixel_rays(dtype=torch.float64)
-        geometry = _CameraGeometry(camera, valid, rays, ok & torch.as_tensor(valid))
-        self._cameras[key] = geometry
+        self._cameras[key] = camera
         if len(self._cameras) > _CAMERA_CACHE:
             self._cameras.popitem(last=False)
-        return geometry
+        return camera
 
     def _item(self, index: int) -> _Source:
         if index in self._cache:
@@ -232,7 +216,7 @@ class PatchDataset(torch.utils.data.Dataset):
                     depth = np.where(np.asarray(camera.mask, bool), depth, np.float32(0.0))
                 camera = None
             else:
-                camera = self._geometry(camera).camera
+                camera = self._shared_camera(camera)
         elif "K" in item:
             K = Intrinsics.from_matrix(item["K"]).numpy()
         else:
@@ -348,10 +332,6 @@ class PatchDataset(torch.utils.data.Dataset):
             return PatchLayout(size, source.K, (draw.patch,), self.method, self.rotation, padding)
         layout = PatchLayout(size, source.K, (draw.patch,), self.method, "upright" if self._is_ray(source) else
                              self.rotation, padding, camera=source.camera, down=self.down)
-        # the source rays of every layout of this camera are one tensor, computed once (patchwrap.ray_maps keeps
-        # them per layout, and every sample is a new layout)
-        g = self._geometry(source.camera)
-        object.__setattr__(layout, "_ray_cache", {"valid": g.valid, ("rays", "cpu"): (g.rays, g.rays_valid)})
         return layout
 
     def __getitem__(self, i: int) -> dict[str, Any]:

@@ -55,26 +55,21 @@ def as_depth_kind(merged: MergedDepth, layout: PatchLayout, kind: DepthKind) -> 
     if kind not in DEPTH_KINDS:
         raise ValueError(f"depth_kind must be 'z' or 'distance', got {kind!r}")
     device = merged.depth.device
-    if layout.depth_kind == "z" and kind == "z" and (camera is None or camera.is_pinhole):
-        if camera is None or camera.mask is None:
-            return merged
-        factor = None
-    elif layout.depth_kind == "z" and (camera is None or camera.is_pinhole):
-        factor = _pinhole_ray_norm(layout.K, layout.image_size, device)
-    else:
-        factor = torch.ones(layout.image_size, dtype=torch.float64, device=device)
-        if layout.depth_kind == "z":
-            factor = _pinhole_ray_norm(layout.K, layout.image_size, device)
-        if kind == "z":
-            rz = source_rays(layout, device)[0][..., 2]
-            factor = torch.where(rz > 0, factor * rz, torch.zeros_like(rz))
+    pinhole_z = layout.depth_kind == "z" and (camera is None or camera.is_pinhole)  # z of layout.K is the truth
+    factor = None
+    if layout.depth_kind == "z" and not (pinhole_z and kind == "z"):
+        factor = _pinhole_ray_norm(layout.K, layout.image_size, device)  # z of layout.K -> distance
+    if kind == "z" and not pinhole_z:
+        rz = source_rays(layout, device)[0][..., 2]  # distance -> z along the camera's true rays
+        factor = torch.where(rz > 0, rz if factor is None else factor * rz, torch.zeros_like(rz))
+    if factor is None and (camera is None or (camera.is_pinhole and camera.mask is None)):
+        return merged
     valid = merged.valid
     if camera is not None:
         valid = valid & torch.as_tensor(source_valid(layout), device=device)
-    if factor is None:
-        return MergedDepth(torch.where(valid, merged.depth, 0.0), valid, merged.coverage * valid, merged.spread * valid)
-    valid = valid & (factor > 0)
-    f = factor.to(merged.depth.dtype)
+    if factor is not None:
+        valid = valid & (factor > 0)
+    f = 1.0 if factor is None else factor.to(merged.depth.dtype)
     return MergedDepth(torch.where(valid, merged.depth * f, 0.0), valid, torch.where(valid, merged.coverage, 0),
                        torch.where(valid, merged.spread * f, 0.0))
 

@@ -3,8 +3,9 @@
 A ray layout (``PatchLayout.is_ray``) maps patch pixels to the source through rays: patch pixel p' -> ray
 K'^-1 p' -> source ray R^T K'^-1 p' -> source pixel ``camera.project``; and back: source pixel ->
 unit ray rhat (``camera.unproject``, an iterative solve for distorted models) -> patch frame q = R rhat
--> patch coordinate u = pi(K' q) where q_z > 0. The source rays, their validity and each patch's box of
-source pixels do not depend on the image, so they are computed once and kept on the layout.
+-> patch coordinate u = pi(K' q) where q_z > 0. None of it depends on the image: the source rays and their
+validity are computed once per camera and kept on it, the sampling points and each patch's box of source
+pixels once per layout and kept on the layout.
 
 Convention: source and patch pixels with integer centres; rays in the source frame (x right, y down, z
 forward); R = R_patch_from_source; float64 for geometry.
@@ -26,17 +27,28 @@ if TYPE_CHECKING:
 __all__ = ["source_rays", "source_valid", "patch_source_points", "patch_boxes"]
 
 
-def _cache(layout: PatchLayout) -> dict:
-    cache = layout.__dict__.get("_ray_cache")
+def _cache_on(owner: object, name: str) -> dict:
+    cache = owner.__dict__.get(name)
     if cache is None:
         cache = {}
-        object.__setattr__(layout, "_ray_cache", cache)
+        object.__setattr__(owner, name, cache)
     return cache
 
 
+def _cache(layout: PatchLayout) -> dict:
+    """What depends on the patches (sampling points, boxes): kept on the layout."""
+    return _cache_on(layout, "_ray_cache")
+
+
+def _camera_cache(layout: PatchLayout) -> dict:
+    """What depends on the source camera only (valid pixels, rays): kept on the camera, so every layout of one
+    camera (a training set draws a new one-patch layout per sample) shares it."""
+    return _cache_on(layout.camera, "_source_geometry") if layout.camera is not None else _cache(layout)
+
+
 def source_valid(layout: PatchLayout) -> np.ndarray:
-    """(H, W) bool: the source pixels that see the scene (``camera.valid_mask()``), cached on the layout."""
-    cache = _cache(layout)
+    """(H, W) bool: the source pixels that see the scene (``camera.valid_mask()``), cached on the camera."""
+    cache = _camera_cache(layout)
     if "valid" not in cache:
         cache["valid"] = layout.source_camera.valid_mask()
     return cache["valid"]
@@ -44,8 +56,8 @@ def source_valid(layout: PatchLayout) -> np.ndarray:
 
 def source_rays(layout: PatchLayout, device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit rays (H, W, 3) float64 of every source pixel and their validity (H, W) (``source_valid``), cached
-    per device on the layout."""
-    cache = _cache(layout)
+    per device on the camera."""
+    cache = _camera_cache(layout)
     key = ("rays", str(torch.device(device) if device is not None else torch.device("cpu")))
     if key not in cache:
         cpu = ("rays", "cpu")
