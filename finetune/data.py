@@ -338,7 +338,7 @@ class PatchDataset(torch.utils.data.Dataset):
         d = self.draw(i)
         source = self._item(d.index)
         layout = self.layout(d)
-        batch = extract_patch_batch(source.image.unsqueeze(0), [layout], fill=self.fill)
+        batch = extract_patch_batch(source.image.unsqueeze(0), [layout], fill=self.fill, cache=False)
         patch, valid = batch.patches[0], batch.valid[0]
         if source.camera is None and source.depth_kind == "z":
             gt = extract_depth(source.depth, layout).depth[0]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Sequence
-from typing import Generic, TypeVar
+from typing import Generic, Optional, TypeVar
 
 import numpy as np
 
@@ -28,17 +28,20 @@ DEFAULT_RTOL = 1e-7
 class ToleranceCache(Generic[V]):
     """``get(exact, arrays, build)``: the value stored under ``exact`` whose arrays match, else ``build()``.
 
-    At most ``maxsize`` values are kept (least recently used leave first). One lock guards every
+    At most ``maxsize`` values are kept (least recently used leave first), and with ``max_bytes`` at most that
+    many bytes of values that have an ``nbytes`` (the newest value always stays). One lock guards every
     read and write; ``build`` runs outside it, and when two threads build the same key at once the
     first stored value is the one both get, so every caller of a key shares one object.
     """
 
-    def __init__(self, maxsize: int = 32, rtol: float = DEFAULT_RTOL) -> None:
+    def __init__(self, maxsize: int = 32, rtol: float = DEFAULT_RTOL, *, max_bytes: Optional[int] = None) -> None:
         if maxsize < 1:
             raise ValueError(f"maxsize must be >= 1, got {maxsize}")
         if not rtol >= 0:
             raise ValueError(f"rtol must be >= 0, got {rtol}")
-        self.maxsize, self.rtol = int(maxsize), float(rtol)
+        if max_bytes is not None and max_bytes < 0:
+            raise ValueError(f"max_bytes must be >= 0 or None, got {max_bytes}")
+        self.maxsize, self.rtol, self.max_bytes = int(maxsize), float(rtol), max_bytes
         self._lock = threading.Lock()
         self._entries: OrderedDict[int, tuple[Hashable, tuple[np.ndarray, ...], V]] = OrderedDict()
         self._next_id = 0
@@ -83,9 +86,20 @@ class ToleranceCache(Generic[V]):
                 return value
             self._entries[self._next_id] = (exact, floats, built)
             self._next_id += 1
-            while len(self._entries) > self.maxsize:
+            while len(self._entries) > self.maxsize or (len(self._entries) > 1 and self._over_budget()):
                 self._entries.popitem(last=False)
         return built
+
+    def _over_budget(self) -> bool:
+        if self.max_bytes is None:
+            return False
+        return sum(getattr(value, "nbytes", 0) for _, _, value in self._entries.values()) > self.max_bytes
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored values that report ``nbytes``."""
+        with self._lock:
+            return sum(getattr(value, "nbytes", 0) for _, _, value in self._entries.values())
 
     def clear(self) -> None:
         with self._lock:

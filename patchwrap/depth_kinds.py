@@ -2,7 +2,7 @@
 
 The quantity every camera shares is the distance rho = ||X|| along a pixel's unit ray rhat; a pinhole's
 z-depth is rho * rhat_z, undefined at or past 90 degrees off axis. A merge returns z of ``layout.K`` for
-homography layouts and rho for ray layouts (``PatchLayout.depth_kind``); ``as_depth_kind`` turns it into
+homography layouts and rho for ray layouts (``PatchLayout.depth_kind``); ``depth_kind_factor`` turns it into
 what the caller asked for, keeps only the pixels the source camera sees, and masks z where rhat_z <= 0.
 
 Convention: source pixels with integer centres; camera frame x right, y down, z forward; metres.
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Hashable
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, Optional
 
 import numpy as np
 import torch
@@ -21,10 +21,10 @@ from .cameras import Camera
 from .geometry import pixel_grid, pixel_rays
 
 if TYPE_CHECKING:
-    from .merge import MergedDepth
     from .patch_camera import PatchLayout
 
-__all__ = ["DepthKind", "DEPTH_KINDS", "default_depth_kind", "as_depth_kind", "point_map", "camera_cache_key"]
+__all__ = ["DepthKind", "DEPTH_KINDS", "default_depth_kind", "depth_kind_factor", "point_map",
+           "camera_cache_key"]
 
 DepthKind = Literal["z", "distance"]
 DEPTH_KINDS = ("z", "distance")
@@ -41,20 +41,21 @@ def _pinhole_ray_norm(K: np.ndarray, size: tuple[int, int], device) -> torch.Ten
     return pixel_rays(K, pixel_grid(size, dtype=torch.float64, device=device)).norm(dim=-1)
 
 
-def as_depth_kind(merged: MergedDepth, layout: PatchLayout, kind: DepthKind) -> MergedDepth:
-    """``merged`` (of ``layout.depth_kind``) as depth of ``kind``, valid only where the source camera sees.
+def depth_kind_factor(layout: PatchLayout, kind: DepthKind, device=None
+                      ) -> tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
+    """What turns a merge of ``layout.depth_kind`` into depth of ``kind``: (factor (H, W) float64 or None for 1,
+    seen (H, W) bool or None for all), with depth of ``kind`` = merged depth * factor where ``seen`` (the source
+    camera sees the pixel and the factor is positive: z is undefined at or past 90 degrees off axis).
 
     Homography layouts of a non-pinhole source (``crop``, ``full``) saw it as the pinhole ``layout.K``: their
     distance is z ||K^-1 p|| along that pinhole's rays, as the model believed; z is then taken along the
     camera's true rays.
     """
-    from .merge import MergedDepth
     from .ray_maps import source_rays, source_valid
 
-    camera = layout.camera
     if kind not in DEPTH_KINDS:
         raise ValueError(f"depth_kind must be 'z' or 'distance', got {kind!r}")
-    device = merged.depth.device
+    camera = layout.camera
     pinhole_z = layout.depth_kind == "z" and (camera is None or camera.is_pinhole)  # z of layout.K is the truth
     factor = None
     if layout.depth_kind == "z" and not (pinhole_z and kind == "z"):
@@ -63,15 +64,13 @@ def as_depth_kind(merged: MergedDepth, layout: PatchLayout, kind: DepthKind) -> 
         rz = source_rays(layout, device)[0][..., 2]  # distance -> z along the camera's true rays
         factor = torch.where(rz > 0, rz if factor is None else factor * rz, torch.zeros_like(rz))
     if factor is None and (camera is None or (camera.is_pinhole and camera.mask is None)):
-        return merged
-    valid = merged.valid
+        return None, None
+    seen = None
     if camera is not None:
-        valid = valid & torch.as_tensor(source_valid(layout), device=device)
+        seen = torch.as_tensor(source_valid(layout), device=device)
     if factor is not None:
-        valid = valid & (factor > 0)
-    f = 1.0 if factor is None else factor.to(merged.depth.dtype)
-    return MergedDepth(torch.where(valid, merged.depth * f, 0.0), valid, torch.where(valid, merged.coverage, 0),
-                       torch.where(valid, merged.spread * f, 0.0))
+        seen = factor > 0 if seen is None else seen & (factor > 0)
+    return factor, seen
 
 
 def point_map(depth: torch.Tensor, valid: torch.Tensor, camera: Camera, kind: DepthKind) -> torch.Tensor:

@@ -7,6 +7,7 @@ lies inside [-0.5, W - 0.5] x [-0.5, H - 0.5] and in front of the image camera.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import NamedTuple, Optional, Union
 
@@ -15,7 +16,8 @@ import torch
 import torch.nn.functional as F
 
 from .geometry import pixel_grid, pixel_rays
-from .layout import PatchCamera, PatchLayout
+from .layout_geometry import SamplingGeometry, _crop_overlap, _homography_points, sampling_geometry
+from .patch_camera import PatchLayout
 from .ray_maps import patch_source_points, source_rays
 
 __all__ = [
@@ -32,50 +34,9 @@ __all__ = [
 SPARSE_DENSITY = 0.5
 
 
-def _source_points(layout: PatchLayout, device, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
-    """Image points read by every patch pixel, (N, h, w, 2), and their homogeneous scale (N, h, w)."""
-    h, w = layout.patch_size
-    g = pixel_grid((h, w), dtype=torch.float64, device=device)
-    Hinv = torch.as_tensor(np.stack([np.linalg.inv(p.H) for p in layout.patches]), dtype=torch.float64, device=device)
-    q = torch.einsum("nij,hwj->nhwi", Hinv[:, :, :2], g) + Hinv[:, None, None, :, 2]
-    s = q[..., 2]
-    return (q[..., :2] / s.unsqueeze(-1)).to(dtype), s.to(dtype)
-
-
-def _sample_points(layout: PatchLayout, device, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
-    """Source pixels read by every patch pixel (N, h, w, 2) and whether each sees the source (N, h, w): through
-    H^-1 for homography layouts (inside the image, in front), through rays for ray layouts (``ray_maps``)."""
-    if layout.is_ray:
-        xy, ok = patch_source_points(layout, device)
-        return xy.to(dtype), ok
-    H_img, W_img = layout.image_size
-    xy, s = _source_points(layout, device, dtype)
-    x, y = xy[..., 0], xy[..., 1]
-    return xy, (s > 0) & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
-
-
 def patch_valid_mask(layout: PatchLayout, device=None) -> torch.Tensor:
     """Which patch pixels see the image, (N, h, w) bool (False where the patch leaves the image)."""
-    H_img, W_img = layout.image_size
-    h, w = layout.patch_size
-    if layout.patches[0].is_crop:
-        out = torch.zeros((len(layout), h, w), dtype=torch.bool, device=device)
-        for i, p in enumerate(layout.patches):
-            (ys, xs), (pys, pxs) = _crop_overlap(p, layout.image_size)
-            out[i, pys, pxs] = True
-        return out
-    return _sample_points(layout, device)[1]
-
-
-def _crop_overlap(p: PatchCamera, image_size: tuple[int, int]) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
-    """Slices of the image and of the crop patch that overlap."""
-    H_img, W_img = image_size
-    h, w = p.size
-    x0, y0 = p.crop_offset
-    xa, xb = max(x0, 0), min(x0 + w, W_img)
-    ya, yb = max(y0, 0), min(y0 + h, H_img)
-    xb, yb = max(xa, xb), max(ya, yb)
-    return (slice(ya, yb), slice(xa, xb)), (slice(ya - y0, yb - y0), slice(xa - x0, xb - x0))
+    return sampling_geometry(layout, device).valid.clone()
 
 
 def _check_layouts(images: torch.Tensor, layouts: Sequence[PatchLayout]) -> None:
@@ -134,11 +95,12 @@ def extract_patches(
 
 def extract_patch_batch(
     images: torch.Tensor, layouts: Sequence[PatchLayout], *, fill: Union[float, Sequence[float]] = 0.0,
+    cache: bool = True,
 ) -> PatchBatch:
-    """``extract_patches`` for (B, 3, H, W) and B layouts, with the validity of every patch pixel."""
+    """``extract_patches`` for (B, 3, H, W) and B layouts, with the validity of every patch pixel. The sampling
+    geometry comes from ``layout_geometry.GEOMETRY_CACHE`` (``cache=False``: built for this call only)."""
     _check_layouts(images, layouts)
     B, C, H_img, W_img = images.shape
-    h, w = layouts[0].patch_size
     counts = [len(lay) for lay in layouts]
     device = images.device
     index = torch.repeat_interleave(torch.arange(B, device=device), torch.tensor(counts, device=device))
@@ -146,46 +108,71 @@ def extract_patch_batch(
     # is 1 px beyond x = 1024, bfloat16's 8 px), and grid_sample's float16/bfloat16 CPU kernel returns
     # NaN and values up to 3e38 even on an in-range grid; patches go back to the input dtype at the end
     work = torch.float64 if images.dtype == torch.float64 else torch.float32
+    crop = all(lay.patches[0].is_crop for lay in layouts)
     out_dtype = images.dtype if images.is_floating_point() else work
-    fill_t = torch.as_tensor(fill, dtype=out_dtype, device=device).reshape(-1, 1, 1)
-    if fill_t.numel() not in (1, C):
-        raise ValueError(f"fill must be a value or one per channel ({C}), got {fill!r}")
-    if all(lay.patches[0].is_crop for lay in layouts):
-        out = fill_t.to(images.dtype).expand(C, h, w).repeat(sum(counts), 1, 1, 1)
-        valid = torch.zeros((sum(counts), h, w), dtype=torch.bool, device=device)
-        k = 0
-        for b, lay in enumerate(layouts):
-            for p in lay.patches:
-                (ys, xs), (pys, pxs) = _crop_overlap(p, (H_img, W_img))
-                out[k, :, pys, pxs] = images[b, :, ys, xs]
-                valid[k, pys, pxs] = True
-                k += 1
-        return PatchBatch(out, index, valid)
-    n_max = max(counts)
-    grids = torch.full((B, n_max, h, w, 2), -4.0, dtype=work, device=device)
-    valid = torch.zeros((B, n_max, h, w), dtype=torch.bool, device=device)
-    wrap = _wraps(layouts)
-    source = images.to(work)
-    if wrap:
-        # a full panorama continues across its longitude seam: one wrapped column on each side
-        source = torch.cat([source[..., -1:], source, source[..., :1]], dim=-1)
-    W_src = source.shape[-1]
-    for b, lay in enumerate(layouts):
-        xy, ok = _sample_points(lay, device, work)
-        x, y = xy[..., 0] + (1 if wrap else 0), xy[..., 1]
-        grids[b, : len(lay), ..., 0] = torch.where(ok, (2 * x + 1) / W_src - 1, -4.0)
-        grids[b, : len(lay), ..., 1] = torch.where(ok, (2 * y + 1) / H_img - 1, -4.0)
-        valid[b, : len(lay)] = ok
-    sampled = F.grid_sample(source, grids.reshape(B, n_max * h, w, 2), mode="bilinear",
-                            padding_mode="border", align_corners=False)
-    sampled = sampled.reshape(B, C, n_max, h, w).permute(0, 2, 1, 3, 4)
-    keep = torch.cat([torch.arange(n, device=device) + b * n_max for b, n in enumerate(counts)])
-    patches = sampled.reshape(B * n_max, C, h, w)[keep]
-    valid = valid.reshape(B * n_max, h, w)[keep]
-    patches = torch.where(valid.unsqueeze(1), patches.to(out_dtype), fill_t)
+    fill_t = fill_values(fill, C, images.dtype if crop else work, device)
+    geometries = [sampling_geometry(lay, device, work, cache=cache) for lay in layouts]
+    source = images if crop else source_for_sampling(images, work, _wraps(layouts))
+    patches = torch.cat([sample_patches(source[b], g, 0, len(g), fill_t) for b, g in enumerate(geometries)])
+    valid = torch.cat([g.valid for g in geometries])
+    if crop:
+        return PatchBatch(patches, index, valid)
+    patches = patches.to(out_dtype)
     if images.dtype == torch.uint8:
         patches = patches.round().clamp(0, 255).to(torch.uint8)
     return PatchBatch(patches, index, valid)
+
+
+def fill_values(fill: Union[float, Sequence[float]], channels: int, dtype: torch.dtype, device) -> Optional[torch.Tensor]:
+    """``fill`` as a (C,) tensor, or None when it is 0 everywhere (warps then need no fill pass); kept per value,
+    dtype and device, so a prediction copies nothing to the device for it."""
+    values = tuple(float(v) for v in np.atleast_1d(np.asarray(fill, dtype=np.float64)))
+    if len(values) not in (1, channels):
+        raise ValueError(f"fill must be a value or one per channel ({channels}), got {fill!r}")
+    if not any(values):
+        return None
+    return _fill_tensor(values * (channels if len(values) == 1 else 1), dtype, str(torch.device(device or "cpu")))
+
+
+@functools.lru_cache(maxsize=64)
+def _fill_tensor(values: tuple[float, ...], dtype: torch.dtype, device: str) -> torch.Tensor:
+    return torch.tensor(values, dtype=dtype, device=device)
+
+
+def source_for_sampling(images: torch.Tensor, dtype: torch.dtype, wrap: bool) -> torch.Tensor:
+    """(B, C, H, W) images in the sampling dtype; a full panorama (``wrap``) gets one wrapped column on each side,
+    so bilinear reads continue across its longitude seam."""
+    source = images.to(dtype)
+    if wrap:
+        source = torch.cat([source[..., -1:], source, source[..., :1]], dim=-1)
+    return source
+
+
+def sample_patches(source: torch.Tensor, geometry: SamplingGeometry, start: int, stop: int,
+                   fill: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Patches ``start:stop`` of one image, (n, C, h, w): one bilinear ``grid_sample`` over the cached grid of a
+    warp (``source`` from ``source_for_sampling``), slices of a crop; pixels outside the image are ``fill`` (C,)
+    (None: 0)."""
+    C = source.shape[0]
+    h, w = geometry.patch_size
+    n = stop - start
+    if geometry.crops is not None:
+        out = torch.empty((n, C, h, w), dtype=source.dtype, device=source.device)
+        for k, ((ys, xs), (pys, pxs)) in enumerate(geometry.crops[start:stop]):
+            if pys.stop - pys.start < h or pxs.stop - pxs.start < w:
+                if fill is None:
+                    out[k].zero_()
+                else:
+                    out[k].copy_(fill.view(C, 1, 1).expand(C, h, w))
+            out[k, :, pys, pxs] = source[:, ys, xs]
+        return out
+    grid = geometry.grid[start:stop].reshape(1, n * h, w, 2)
+    sampled = F.grid_sample(source.unsqueeze(0), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    patches = sampled.view(C, n, h, w).transpose(0, 1).contiguous()
+    if fill is not None:
+        outside = (~geometry.valid[start:stop]).unsqueeze(1).to(patches.dtype)
+        patches.addcmul_(outside, fill.view(1, C, 1, 1))
+    return patches
 
 
 class DepthPatches(NamedTuple):
@@ -343,7 +330,7 @@ def _sample_depth(z_img: torch.Tensor, layout: PatchLayout) -> DepthPatches:
             (ys, xs), (pys, pxs) = _crop_overlap(p, layout.image_size)
             out[i, pys, pxs] = z_img[ys, xs]
     else:
-        xy, s = _source_points(layout, z_img.device, torch.float64)
+        xy, s = _homography_points(layout, z_img.device)
         xi = torch.floor(xy[..., 0] + 0.5)
         yi = torch.floor(xy[..., 1] + 0.5)
         ok = (s > 0) & (xi >= 0) & (xi < W_img) & (yi >= 0) & (yi < H_img)

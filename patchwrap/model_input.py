@@ -58,13 +58,14 @@ class InputTransform:
 
     def images(self, patches: torch.Tensor) -> torch.Tensor:
         """Patches (b, 3, h, w) -> network input (b, 3, H_in, W_in), padding with the pad value."""
-        fill = torch.tensor(self.pad_value, dtype=patches.dtype, device=patches.device).view(1, 3, 1, 1)
         x = patches
         if self.resized != self.patch_size:
             # plain bilinear, no antialiasing: what the families' own recipes do (cv2 INTER_LINEAR)
             x = F.interpolate(x, size=self.resized, mode="bilinear", align_corners=False)
         if self.input_size != self.resized:
-            out = fill.expand(x.shape[0], 3, *self.input_size).clone()
+            out = torch.empty((x.shape[0], 3, *self.input_size), dtype=x.dtype, device=x.device)
+            for channel, value in enumerate(self.pad_value):
+                out[:, channel].fill_(value)
             top, left = self.pad
             out[:, :, top : top + self.resized[0], left : left + self.resized[1]] = x
             x = out

@@ -19,6 +19,7 @@ __all__ = [
     "check_layout_args",
     "check_layout_options",
     "check_image",
+    "check_image_range",
     "check_intrinsics_fit",
     "check_max_patch_pixels",
     "METHODS",
@@ -160,11 +161,22 @@ def check_layout_options(
     return patch_size
 
 
-def check_image(image: Any, name: str = "image") -> tuple[torch.Tensor, bool, bool]:
+def check_image_range(lo: float, hi: float, name: str = "image") -> None:
+    """Refuse float images with non-finite values or values outside [0, 1] (``lo``, ``hi``: their min and max)."""
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"{name} has non-finite values (NaN or inf)")
+    if lo < -1e-3 or hi > 1.0 + 1e-3:
+        raise ValueError(f"{name} as floats must be RGB in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
+                         "(divide 0-255 images by 255, or pass uint8)")
+
+
+def check_image(image: Any, name: str = "image", *, check_range: bool = True) -> tuple[torch.Tensor, bool, bool]:
     """Normalise an image or batch to float32 (B, 3, H, W) in [0, 1].
 
     Accepts numpy (H, W, 3) uint8 RGB (or float in [0, 1]), (B, H, W, 3); torch (3, H, W) or
-    (B, 3, H, W), uint8 or float in [0, 1]. Returns (batch, was_numpy, was_batched).
+    (B, 3, H, W), uint8 or float in [0, 1]. Returns (batch, was_numpy, was_batched). ``check_range=False``
+    leaves the float range to the caller (``check_image_range``), who may read it later in one device
+    synchronisation with other checks.
     """
     if isinstance(image, np.ndarray):
         if image.ndim not in (3, 4) or image.shape[-1] != 3:
@@ -187,13 +199,9 @@ def check_image(image: Any, name: str = "image") -> tuple[torch.Tensor, bool, bo
     if t.dtype == torch.uint8:
         t = t.float() / 255.0
     elif t.is_floating_point():
-        if not torch.isfinite(t).all():
-            raise ValueError(f"{name} has non-finite values (NaN or inf)")
         t = t.float()
-        lo, hi = float(t.min()), float(t.max())
-        if lo < -1e-3 or hi > 1.0 + 1e-3:
-            raise ValueError(f"{name} as floats must be RGB in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
-                             "(divide 0-255 images by 255, or pass uint8)")
+        if check_range:
+            check_image_range(*torch.stack(torch.aminmax(t)).tolist(), name)
     else:
         raise TypeError(f"{name} must be uint8 or floating point in [0, 1], got dtype {t.dtype}")
     if t.shape[-2] < 1 or t.shape[-1] < 1:

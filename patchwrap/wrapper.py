@@ -25,14 +25,15 @@ from .adapter import CallableAdapter, PatchModel, as_patch_model, model_device
 from .cache import ToleranceCache
 from .cameras import Camera
 from .constraints import InputConstraints
-from .depth_kinds import DepthKind, as_depth_kind, camera_cache_key, default_depth_kind, point_map
-from .extract import extract_patch_batch
+from .depth_kinds import DepthKind, camera_cache_key, default_depth_kind, point_map
+from .extract import fill_values, sample_patches, source_for_sampling
 from .fov import DEFAULT_UNDISTORT_FOV
 from .geometry import DEFAULT_DOWN, Rotation
 from .layout import Method, PatchLayout, _plan_layout, input_scale
-from .merge import MergedDepth, Weight, merge_patches
+from .layout_geometry import merge_geometry, sampling_geometry
+from .merge import DepthAccumulator, MergedDepth, Weight, clean_depth
 from .model_input import plan_model_input
-from .validation import check_cameras_batch, check_image, check_layout_options, check_max_patch_pixels
+from .validation import check_cameras_batch, check_image, check_image_range, check_layout_options, check_max_patch_pixels
 
 __all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model",
            "DEFAULT_BATCH_PIXELS", "batch_patches"]
@@ -174,63 +175,99 @@ def predict_patches(
     device: torch.device,
     on_masked: Optional[Callable[[int], None]] = None,
     depth_kind: Optional[DepthKind] = None,
+    cache: bool = True,
+    image_range: Optional[torch.Tensor] = None,
 ) -> list[MergedDepth]:
     """Run ``model`` on every patch of ``layouts`` (one per image of ``images`` (B, 3, H, W)) and merge.
 
     The merged depth is of kind ``depth_kind`` (default: the source camera's, "z" for pinhole and OpenCV
-    sources, "distance" for fisheyes and panoramas; ``depth_kinds.as_depth_kind``).
+    sources, "distance" for fisheyes and panoramas; ``depth_kinds.depth_kind_factor``).
 
     Patches of all images go through the model in batches of ``settings.batch_size`` (``"auto"``:
-    ``batch_patches``); outputs are checked, cropped/resized back to the patch (``plan_model_input``) and
-    merged per image. With ``invalid_depth="mask"``, ``on_masked(n)`` hears of each batch's masked pixels
-    (default: a warning per batch).
+    ``batch_patches``), a batch mixing images where it spans several: each batch is sampled with the cached
+    geometry (``layout_geometry``, unless ``cache=False``), run, checked, cropped/resized back to the patch
+    (``plan_model_input``) and streamed into each image's ``DepthAccumulator``, so memory holds one batch of
+    patches whatever their number. The finite/positive check of the model's depth is read once, at the end (one
+    host synchronisation on CUDA), with ``image_range`` (the float images' (min, max) on the device, left
+    unchecked by ``check_image(check_range=False)``) when given. With ``invalid_depth="mask"``, ``on_masked(n)``
+    hears of the masked pixels (default: a warning).
     """
-    groups: dict[tuple[tuple[int, int], float], list[int]] = {}
+    groups: dict[tuple[tuple[int, int], float, bool], list[int]] = {}
     for b, lay in enumerate(layouts):
-        groups.setdefault((lay.patch_size, _input_scale(lay, constraints)), []).append(b)
+        wrap = lay.is_ray and lay.source_camera.wraps
+        groups.setdefault((lay.patch_size, _input_scale(lay, constraints), wrap), []).append(b)
     results: list[Optional[MergedDepth]] = [None] * len(layouts)
     amp_dtype = {"float16": torch.float16, "bfloat16": torch.bfloat16}.get(settings.dtype or "float32")
-    for (size, scale), members in groups.items():
-        lays = [layouts[b] for b in members]
-        patches, _, valid = extract_patch_batch(images[members].to(device), lays, fill=constraints.pad_value)
-        K_patch = torch.cat([lay.K_patches(dtype=torch.float32, device=device) for lay in lays])
+    n_bad = torch.zeros((), dtype=torch.int64, device=device)
+    for (size, scale, wrap), members in groups.items():
+        crop = all(layouts[b].patches[0].is_crop for b in members)
+        member_images = images if members == list(range(len(images))) else images[members]
+        source = member_images.to(device) if crop else source_for_sampling(member_images.to(device), torch.float32, wrap)
+        fill = fill_values(constraints.pad_value, source.shape[1], torch.float32, device)
+        sampling = [sampling_geometry(layouts[b], device, cache=cache) for b in members]
+        accumulators = [DepthAccumulator(merge_geometry(layouts[b], device, weight=settings.weight,
+                                                        depth_kind=depth_kind or default_depth_kind(layouts[b]),
+                                                        cache=cache)) for b in members]
         tf = plan_model_input(size, constraints, scale)
-        depth_out = torch.empty((len(patches), *size), dtype=torch.float32, device=device)
-        conf_out: Optional[torch.Tensor] = None
         step = batch_patches(settings.batch_size, tf.input_size)
-        for s in range(0, len(patches), step):
-            sl = slice(s, s + step)
-            x = tf.images(patches[sl])
-            K_in = tf.intrinsics(K_patch[sl])
+        pairs = [(j, i) for j, g in enumerate(sampling) for i in range(len(g))]
+        for s in range(0, len(pairs), step):
+            segments = _segments(pairs[s : s + step])
+            patches = _cat([sample_patches(source[j], sampling[j], i0, i1, fill) for j, i0, i1 in segments])
+            valid = _cat([sampling[j].valid[i0:i1] for j, i0, i1 in segments])
+            n_valid = sum(sampling[j].valid_count[i0:i1].sum() for j, i0, i1 in segments)
+            K_patch = _cat([sampling[j].K_patches[i0:i1] for j, i0, i1 in segments])
+            full = all(sampling[j].all_valid[i0:i1].all() for j, i0, i1 in segments)
+            x = tf.images(patches)
+            K_in = tf.intrinsics(K_patch)
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
                 out = model(x, K_in)
             d, c = _split_output(out, x.shape[0], tf.input_size, any_size=tf.output_resize is not None)
-            d = tf.output(d, K_in, is_depth=True)
-            bad = valid[sl] & ~(torch.isfinite(d) & (d > 0))
-            if bool(bad.any()):
-                n_bad = int(bad.sum())
-                if settings.invalid_depth == "raise":
-                    raise ValueError(f"model returned non-finite or non-positive depth at {n_bad} patch pixels; "
-                                     "from Python, build the PatchWrapper with invalid_depth='mask' (patchwrap "
-                                     "predict / eval: --invalid-depth mask) to drop such pixels with a warning")
-                if on_masked is not None:
-                    on_masked(n_bad)
-                else:
-                    _warn(f"masking {n_bad} patch pixels where the model returned non-finite or non-positive depth",
-                          RuntimeWarning)
-            depth_out[sl] = torch.where(valid[sl] & ~bad, d, torch.zeros_like(d))
+            d = clean_depth(tf.output(d, K_in, is_depth=True), torch.float32)
+            if not full:
+                d.mul_(valid)
+            n_bad = n_bad + (n_valid - torch.sign(d).sum().to(torch.int64))
             if c is not None:
-                if conf_out is None:
-                    conf_out = torch.ones_like(depth_out)
-                conf_out[sl] = tf.output(c, K_in, is_depth=False)
-        offset = 0
-        for b, lay in zip(members, lays):
-            n = len(lay)
-            conf = None if conf_out is None else conf_out[offset : offset + n]
-            merged = merge_patches(depth_out[offset : offset + n], lay, weight=settings.weight, confidence=conf)
-            results[b] = as_depth_kind(merged, lay, depth_kind or default_depth_kind(lay))
-            offset += n
+                c = clean_depth(tf.output(c, K_in, is_depth=False), torch.float32)
+            k = 0
+            for j, i0, i1 in segments:
+                for i in range(i0, i1):
+                    accumulators[j].add(i, d[k], None if c is None else c[k])
+                    k += 1
+        for b, acc in zip(members, accumulators):
+            results[b] = acc.result()
+    if image_range is None:
+        n = int(n_bad)
+    else:
+        n, lo, hi = torch.cat([n_bad.double().view(1), image_range.double().to(device)]).tolist()
+        check_image_range(lo, hi, "image")
+    if n:
+        n = int(n)
+        if settings.invalid_depth == "raise":
+            raise ValueError(f"model returned non-finite or non-positive depth at {n} patch pixels; "
+                             "from Python, build the PatchWrapper with invalid_depth='mask' (patchwrap "
+                             "predict / eval: --invalid-depth mask) to drop such pixels with a warning")
+        if on_masked is not None:
+            on_masked(n)
+        else:
+            _warn(f"masking {n} patch pixels where the model returned non-finite or non-positive depth",
+                  RuntimeWarning)
     return results  # type: ignore[return-value]
+
+
+def _cat(tensors: list[torch.Tensor]) -> torch.Tensor:
+    return tensors[0] if len(tensors) == 1 else torch.cat(tensors)
+
+
+def _segments(pairs: Sequence[tuple[int, int]]) -> list[tuple[int, int, int]]:
+    """(image, first patch, end patch) runs of consecutive (image, patch) pairs."""
+    out: list[tuple[int, int, int]] = []
+    for j, i in pairs:
+        if out and out[-1][0] == j and out[-1][2] == i:
+            out[-1] = (j, out[-1][1], i + 1)
+        else:
+            out.append((j, i, i + 1))
+    return out
 
 
 class PatchWrapper:
@@ -398,7 +435,9 @@ class PatchWrapper:
             raise TypeError("predict() needs the camera: predict(image, K) with a 3x3 K, or a patchwrap.cameras camera")
         if depth_kind is not None and depth_kind not in ("z", "distance"):
             raise ValueError(f"depth_kind must be 'z', 'distance' or None, got {depth_kind!r}")
-        batch, was_numpy, batched = check_image(image, "image")
+        on_device = isinstance(image, torch.Tensor) and image.device.type != "cpu"
+        batch, was_numpy, batched = check_image(image, "image", check_range=not on_device)
+        image_range = torch.stack(torch.aminmax(batch)) if on_device and image.is_floating_point() else None
         H_img, W_img = batch.shape[-2:]
         is_model = isinstance(camera, (Camera, dict)) or (isinstance(camera, (list, tuple)) and
                                                            any(isinstance(c, Camera) for c in camera))
@@ -421,7 +460,7 @@ class PatchWrapper:
             with torch.no_grad():
                 merged = predict_patches(self._call, batch, layouts, constraints=constraints,
                                          settings=self.settings, device=self.device, on_masked=on_masked,
-                                         depth_kind=kind)
+                                         depth_kind=kind, image_range=image_range)
         finally:
             self._leave_eval()
         if masked[0]:
@@ -464,8 +503,6 @@ class PatchWrapper:
                  batched: bool, kind: str = "z") -> DepthPrediction:
         fields = {}
         for name in ("depth", "valid", "coverage", "spread"):
-            t = torch.stack([getattr(m, name) for m in merged])
-            if not batched:
-                t = t[0]
+            t = torch.stack([getattr(m, name) for m in merged]) if batched else getattr(merged[0], name)
             fields[name] = t.cpu().numpy() if was_numpy else t.to(image.device)
         return DepthPrediction(**fields, layout=layouts if batched else layouts[0], depth_kind=kind)
