@@ -20,6 +20,7 @@ import numpy as np
 from .camera import Intrinsics
 from .cameras import Camera, as_camera
 from .constraints import InputConstraints
+from .footprints import column_spans, footprint_points, line_admissible, union_counts, union_mask
 from .fov import DEFAULT_UNDISTORT_FOV, plan_fov_layout
 from .geometry import (
     DEFAULT_DOWN,
@@ -194,23 +195,38 @@ _INTERVALS_LOCK = threading.Lock()
 _INTERVALS_SIZE = 4096
 
 
-def _interval(K_image, image_size, shape, padding, *, along: Literal["x", "y"], at: float) -> Optional[tuple[float, float]]:
-    """The admissible range of centres along a row (along="x", y = at) or a column (x = at), memoised."""
-    key = (np.asarray(K_image, np.float64).tobytes(), tuple(image_size), shape, float(padding), along, float(at))
+def _intervals(K_image, image_size, padding, queries: Sequence[tuple[_Shape, str, float]]
+               ) -> list[Optional[tuple[float, float]]]:
+    """``_interval`` of many (shape, along, at) queries, the missing ones solved together."""
+    K_image = np.asarray(K_image, np.float64)
+    kb, size = K_image.tobytes(), tuple(image_size)
+    keys = [(kb, size, shape, float(padding), along, float(at)) for shape, along, at in queries]
+    out: list = [None] * len(keys)
+    todo: dict[tuple, list[int]] = {}
     with _INTERVALS_LOCK:
-        if key in _INTERVALS:
-            _INTERVALS.move_to_end(key)
-            return _INTERVALS[key]
-    value = _solve_interval(K_image, image_size, shape, padding, along=along, at=at)
-    with _INTERVALS_LOCK:
-        _INTERVALS[key] = value
-        while len(_INTERVALS) > _INTERVALS_SIZE:
-            _INTERVALS.popitem(last=False)
-    return value
+        for i, key in enumerate(keys):
+            if key in _INTERVALS:
+                _INTERVALS.move_to_end(key)
+                out[i] = _INTERVALS[key]
+            else:
+                todo.setdefault(key, []).append(i)
+    if todo:
+        missing = list(todo)
+        values = _solve_intervals(K_image, image_size, padding, [(k[2], k[4], k[5]) for k in missing])
+        with _INTERVALS_LOCK:
+            for key, value in zip(missing, values):
+                for i in todo[key]:
+                    out[i] = value
+                _INTERVALS[key] = value
+            while len(_INTERVALS) > _INTERVALS_SIZE:
+                _INTERVALS.popitem(last=False)
+    return out
 
 
 def _solve_interval(K_image, image_size, shape, padding, *, along: Literal["x", "y"], at: float
                     ) -> Optional[tuple[float, float]]:
+    """The reference solver of ``_interval``: a scan of ``_ROW_SAMPLES`` centres, then ``_REFINE_STEPS`` scans of
+    ``_REFINE_SAMPLES`` between each end's last admissible and first inadmissible centre; ``_admissible`` decides."""
     H_img, W_img = image_size
     extent = W_img if along == "x" else H_img
     s = np.linspace(-0.5, extent - 0.5, _ROW_SAMPLES)
@@ -222,15 +238,8 @@ def _solve_interval(K_image, image_size, shape, padding, *, along: Literal["x", 
     ok = _admissible(K_image, image_size, centers(s), shape, padding)
     if not ok.any():
         return None
-    idx = np.flatnonzero(ok)
-    mid = (extent - 1) / 2
-    # the run of admissible samples closest to the middle of the image
-    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
-    run = min(runs, key=lambda r: 0.0 if s[r[0]] <= mid <= s[r[-1]] else min(abs(s[r[0]] - mid), abs(s[r[-1]] - mid)))
-    lo_in, hi_in = s[run[0]], s[run[-1]]
-    lo_out = s[run[0] - 1] if run[0] > 0 else None
-    hi_out = s[run[-1] + 1] if run[-1] + 1 < len(s) else None
-    ends = np.array([[lo_in, lo_in if lo_out is None else lo_out], [hi_in, hi_in if hi_out is None else hi_out]])
+    lo_in, lo_out, hi_in, hi_out = _chosen_run(s, ok, (extent - 1) / 2)
+    ends = np.array([[lo_in, lo_out], [hi_in, hi_out]])
     for _ in range(_REFINE_STEPS):
         t = np.linspace(0.0, 1.0, _REFINE_SAMPLES)
         pts = ends[:, :1] + t * (ends[:, 1:] - ends[:, :1])
@@ -238,6 +247,88 @@ def _solve_interval(K_image, image_size, shape, padding, *, along: Literal["x", 
         last = np.array([_last_true_prefix(r) for r in ok])
         ends = np.stack([pts[np.arange(2), last], pts[np.arange(2), np.minimum(last + 1, _REFINE_SAMPLES - 1)]], 1)
     return float(ends[0, 0]), float(ends[1, 0])
+
+
+def _chosen_run(s: np.ndarray, ok: np.ndarray, mid: float) -> tuple[float, float, float, float]:
+    """(lo_in, lo_out, hi_in, hi_out): the run of admissible samples closest to ``mid`` and its neighbours
+    (an end of the range is its own neighbour)."""
+    idx = np.flatnonzero(ok)
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    run = min(runs, key=lambda r: 0.0 if s[r[0]] <= mid <= s[r[-1]] else min(abs(s[r[0]] - mid), abs(s[r[-1]] - mid)))
+    lo_in, hi_in = s[run[0]], s[run[-1]]
+    lo_out = s[run[0] - 1] if run[0] > 0 else lo_in
+    hi_out = s[run[-1] + 1] if run[-1] + 1 < len(s) else hi_in
+    return lo_in, lo_out, hi_in, hi_out
+
+
+def _line_centers(along: np.ndarray, at: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Centres (L, S, 2) at positions v (L, S) along L lines: rows (along True, y = at) or columns (x = at)."""
+    other = np.broadcast_to(at[:, None], v.shape)
+    return np.where(along[:, None, None], np.stack([v, other], -1), np.stack([other, v], -1))
+
+
+def _lines_admissible(K_image, image_size, shapes: Sequence[_Shape], centers: np.ndarray, padding: float) -> np.ndarray:
+    """(L, S) bool: ``_admissible`` of centres (L, S, 2), line l of shape l; decided in closed form
+    (``footprints.line_admissible``) and by ``_admissible`` where that leaves a centre undecided."""
+    ok = np.zeros(centers.shape[:2], dtype=bool)
+    groups: dict[tuple, list[int]] = {}
+    for i, sh in enumerate(shapes):
+        groups.setdefault((sh.method, sh.rotation), []).append(i)
+    for (method, rotation), idx in groups.items():
+        ids = np.asarray(idx)
+        focal = np.array([shapes[i].focal for i in idx], np.float64)
+        size = np.array([shapes[i].size for i in idx], np.float64)
+        g_ok, unsure = line_admissible(K_image, image_size, centers[ids], focal, size, method, rotation, padding)
+        for j in np.flatnonzero(unsure.any(axis=1)):
+            cols = np.flatnonzero(unsure[j])
+            g_ok[j, cols] = _admissible(K_image, image_size, centers[ids[j], cols], shapes[ids[j]], padding)
+        ok[ids] = g_ok
+    return ok
+
+
+def _solve_intervals(K_image, image_size, padding, queries: Sequence[tuple[_Shape, str, float]]
+                     ) -> list[Optional[tuple[float, float]]]:
+    """``_solve_interval`` of many queries at once (every scan of every line in one closed-form evaluation)."""
+    H_img, W_img = image_size
+    shapes = [q[0] for q in queries]
+    along = np.array([q[1] == "x" for q in queries])
+    at = np.array([float(q[2]) for q in queries])
+    s_x = np.linspace(-0.5, W_img - 0.5, _ROW_SAMPLES)
+    s_y = np.linspace(-0.5, H_img - 0.5, _ROW_SAMPLES)
+    s = np.where(along[:, None], s_x, s_y)
+    ok = _lines_admissible(K_image, image_size, shapes, _line_centers(along, at, s), padding)
+    out: list[Optional[tuple[float, float]]] = [None] * len(queries)
+    live = np.flatnonzero(ok.any(axis=1))
+    if not len(live):
+        return out
+    ends = np.empty((len(live), 2, 2))
+    okl, sl = ok[live], s[live]
+    first = np.argmax(okl, axis=1)
+    last = _ROW_SAMPLES - 1 - np.argmax(okl[:, ::-1], axis=1)
+    single = okl.sum(axis=1) == last - first + 1
+    rows_ = np.arange(len(live))
+    ends[:, 0, 0], ends[:, 1, 0] = sl[rows_, first], sl[rows_, last]
+    ends[:, 0, 1] = sl[rows_, np.maximum(first - 1, 0)]
+    ends[:, 1, 1] = sl[rows_, np.minimum(last + 1, _ROW_SAMPLES - 1)]
+    for j in np.flatnonzero(~single):
+        i = live[j]
+        extent = W_img if along[i] else H_img
+        lo_in, lo_out, hi_in, hi_out = _chosen_run(s[i], ok[i], (extent - 1) / 2)
+        ends[j] = [[lo_in, lo_out], [hi_in, hi_out]]
+    t = np.linspace(0.0, 1.0, _REFINE_SAMPLES)
+    sub = [shapes[i] for i in live]
+    for _ in range(_REFINE_STEPS):
+        pts = ends[:, :, :1] + t * (ends[:, :, 1:] - ends[:, :, :1])
+        ok_r = _lines_admissible(K_image, image_size, sub, _line_centers(along[live], at[live], pts.reshape(len(live), -1)),
+                                 padding).reshape(len(live), 2, -1)
+        bad = ~ok_r
+        last = np.where(bad.any(axis=2), np.argmax(bad, axis=2) - 1, _REFINE_SAMPLES - 1)
+        nxt = np.minimum(last + 1, _REFINE_SAMPLES - 1)
+        ends = np.stack([np.take_along_axis(pts, (last % _REFINE_SAMPLES)[..., None], 2)[..., 0],
+                         np.take_along_axis(pts, nxt[..., None], 2)[..., 0]], 2)
+    for j, i in enumerate(live):
+        out[i] = (float(ends[j, 0, 0]), float(ends[j, 1, 0]))
+    return out
 
 
 def _last_true_prefix(ok: np.ndarray) -> int:
@@ -277,6 +368,223 @@ def _row_centers(K_image, shape: _Shape, interval: tuple[float, float], y: float
     return np.stack([xs, np.full(len(xs), y)], 1)
 
 
+def _row_centers_many(K_image, items: Sequence[tuple[_Shape, tuple[float, float], float]], n: Optional[int]
+                      ) -> list[np.ndarray]:
+    """``_row_centers`` of many (shape, interval, y) rows: the patch counts of the rows searched together,
+    overlaps decided in closed form and by ``_row_extent`` where that leaves one undecided."""
+    counts = [1 if n is None and hi - lo < 1.0 else (n if n is not None else 0) for _, (lo, hi), _ in items]
+    todo = [i for i, c in enumerate(counts) if c == 0]
+    first = 2
+    while todo and first <= _MAX_PATCHES_PER_ROW:
+        last = min(_MAX_PATCHES_PER_ROW, first + 14 if first == 2 else 2 * first)
+        ns = np.arange(first, last + 1)
+        found = _first_overlapping(K_image, [items[i] for i in todo], ns)
+        for i, k in zip(todo, found):
+            if k >= 0:
+                counts[i] = int(ns[k])
+        todo = [i for i in todo if counts[i] == 0]
+        first = last + 1
+    for i in todo:
+        counts[i] = _MAX_PATCHES_PER_ROW
+    out = []
+    for (_, (lo, hi), y), c in zip(items, counts):
+        xs = np.array([(lo + hi) / 2]) if c == 1 else np.linspace(lo, hi, c)
+        out.append(np.stack([xs, np.full(len(xs), y)], 1))
+    return out
+
+
+def _first_overlapping(K_image, items: Sequence[tuple[_Shape, tuple[float, float], float]], ns: np.ndarray
+                       ) -> list[int]:
+    """Per row, the index into ``ns`` of the first patch count whose adjacent footprints overlap along the row
+    (``_row_centers``' rule), or -1."""
+    seg = np.concatenate([[0], np.cumsum(ns)])
+    pair = np.concatenate([np.arange(seg[k], seg[k + 1] - 1) for k in range(len(ns))])
+    found = [-1] * len(items)
+    groups: dict[tuple, list[int]] = {}
+    for i, (sh, _, _) in enumerate(items):
+        groups.setdefault((sh.method, sh.rotation), []).append(i)
+    for (method, rotation), idx in groups.items():
+        t = np.concatenate([np.arange(k) / (k - 1) for k in ns])
+        lo = np.array([items[i][1][0] for i in idx])
+        hi = np.array([items[i][1][1] for i in idx])
+        xs = lo[:, None] + t * (hi - lo)[:, None]
+        ys = np.array([items[i][2] for i in idx])
+        centers = np.stack([xs, np.broadcast_to(ys[:, None], xs.shape)], -1)
+        size = np.array([items[i][0].size for i in idx], np.float64)
+        focal = np.array([items[i][0].focal for i in idx], np.float64)
+        corners = np.stack([patch_corners(items[i][0].size) for i in idx])[:, None]
+        x, y, _ = footprint_points(K_image, centers, corners, focal[:, None], size[:, None], method, rotation)
+        left, right = _crossings(x, y, ys[:, None, None])
+        gap = right[:, pair] - left[:, pair + 1]
+        low = np.minimum.reduceat(gap, seg[:-1] - np.arange(len(ns)), axis=1)
+        sure, unsure = low > 1e-6, (low >= -1e-6) & (low <= 1e-6)
+        for j, i in enumerate(idx):
+            for k in np.flatnonzero(sure[j] | unsure[j]):
+                if sure[j, k]:
+                    found[i] = int(k)
+                    break
+                sh, (lo, hi), yy = items[i]
+                le, ri = _row_extent(K_image, np.stack([np.linspace(lo, hi, ns[k]), np.full(ns[k], yy)], 1), sh, yy)
+                if np.all(ri[:-1] > le[1:]):
+                    found[i] = int(k)
+                    break
+    return found
+
+
+def _crossings(x: np.ndarray, y: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right x where quadrilaterals (corners x, y (..., 4)) cross the image row ``row``, as ``_row_extent``."""
+    ax, ay = x, y
+    bx, by = np.roll(x, -1, axis=-1), np.roll(y, -1, axis=-1)
+    dy = by - ay
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (row - ay) / dy
+    hit = (t >= 0) & (t <= 1) & (dy != 0)
+    xc = ax + t * (bx - ax)
+    return np.where(hit, xc, np.inf).min(axis=-1), np.where(hit, xc, -np.inf).max(axis=-1)
+
+
+def _place_many(K_image, image_size, padding, rows: int, num_patches: Optional[int],
+                requests: Sequence[tuple[_Shape, Optional[float], float]]) -> list[Optional[np.ndarray]]:
+    """``_place`` of many (shape, row_y, spread) requests, their intervals and rows solved together."""
+    cols = _intervals(K_image, image_size, padding,
+                      [(sh, "y", _principal_column(K_image, image_size)) for sh, _, _ in dict.fromkeys(
+                          (sh, None, 0.0) for sh, _, _ in requests)])
+    col_of = dict(zip(dict.fromkeys(sh for sh, _, _ in requests), cols))
+    row_ys: list[Optional[list[float]]] = []
+    for sh, row_y, spread in requests:
+        col = col_of[sh]
+        if col is None:
+            row_ys.append(None)
+        elif rows == 1:
+            row_ys.append([min(max((col[0] + col[1]) / 2 if row_y is None else row_y, col[0]), col[1])])
+        else:
+            mid, half = (col[0] + col[1]) / 2, spread * (col[1] - col[0]) / 2
+            row_ys.append(list(np.linspace(mid - half, mid + half, rows)))
+    flat = [(sh, y) for (sh, _, _), ys in zip(requests, row_ys) if ys is not None for y in ys]
+    ivs = iter(_intervals(K_image, image_size, padding, [(sh, "x", y) for sh, y in flat]))
+    per_request = []
+    for ys in row_ys:
+        got = None if ys is None else [next(ivs) for _ in ys]
+        per_request.append(None if got is None or any(iv is None for iv in got) else got)
+    items = [(sh, iv, y) for (sh, _, _), ys, got in zip(requests, row_ys, per_request) if got is not None
+             for y, iv in zip(ys, got)]
+    rows_out = iter(_row_centers_many(K_image, items, num_patches))
+    return [None if got is None else np.concatenate([next(rows_out) for _ in got]) for got in per_request]
+
+
+def _principal_column(K_image, image_size) -> float:
+    return min(max(float(K_image[0, 2]), 0.0), image_size[1] - 1.0)
+
+
+def _spans(image_size: tuple[int, int], step: int, corners: np.ndarray, homographies, sizes: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Rows lo..hi (N, C) of the ``step`` grid inside each of N footprints (corners (N, 4, 2), patch sizes
+    (N, 2)), exactly as ``_inside_patch`` decides them; ``homographies(p)`` gives the image-to-patch H (k, 3, 3)
+    of patches p (k,), asked only for the grid points the closed form leaves undecided."""
+    H_img, W_img = image_size
+    xs = np.arange(0, W_img, step, dtype=np.float64)
+    rows = len(range(0, H_img, step))
+    lo, hi, c_lo, c_hi = column_spans(corners, xs, step, rows)
+    empty_sure = hi < lo
+    n_lo = np.clip(np.minimum(lo, c_hi + 1) - c_lo, 0, None)
+    n_hi = np.where(empty_sure, 0, np.clip(c_hi - np.maximum(hi, c_lo - 1), 0, None))
+    if not (n_lo.any() or n_hi.any()):
+        return lo, hi
+    p_idx, c_idx, r_idx = [], [], []
+    for start, count in ((c_lo, n_lo), (np.where(empty_sure, 0, hi + 1), n_hi)):
+        p, c = np.nonzero(count)
+        reps = count[p, c]
+        offs = np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps)
+        p_idx.append(np.repeat(p, reps))
+        c_idx.append(np.repeat(c, reps))
+        r_idx.append(np.repeat(start[p, c], reps) + offs)
+    p, c, r = (np.concatenate(v) for v in (p_idx, c_idx, r_idx))
+    pts = np.stack([xs[c], r * float(step), np.ones(len(r))], 1)
+    inside = np.zeros(len(r), dtype=bool)
+    for k in np.unique(p):
+        sel = p == k
+        inside[sel] = _inside_patch(pts[sel] @ homographies(np.array([k]))[0].T, (int(sizes[k, 0]), int(sizes[k, 1])))
+    lo, hi = lo.copy(), hi.copy()
+    flat = p * lo.shape[1] + c
+    np.minimum.at(lo.reshape(-1), flat, np.where(inside, r, rows))
+    np.maximum.at(hi.reshape(-1), flat, np.where(inside, r, -1))
+    return np.where(hi >= lo, lo, rows), hi
+
+
+def _layouts_spans(K_image, image_size, step: int, layouts: Sequence[tuple[_Shape, np.ndarray]]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_spans`` of the footprints of many planned layouts (``_seen``'s homographies): lo, hi (N, C) over all
+    their patches and the layout of each patch (N,)."""
+    owner = np.concatenate([np.full(len(cs), k) for k, (_, cs) in enumerate(layouts)])
+    local = np.concatenate([np.arange(len(cs)) for _, cs in layouts])
+    centers = np.concatenate([cs for _, cs in layouts])
+    size = np.concatenate([np.tile(np.asarray(sh.size, np.float64), (len(cs), 1)) for sh, cs in layouts])
+    focal = np.concatenate([np.full(len(cs), sh.focal) for sh, cs in layouts])
+    pts = np.stack([patch_corners(sh.size) for sh, cs in layouts for _ in range(len(cs))])
+    corners = np.empty(pts.shape)
+    groups: dict[tuple, list[int]] = {}
+    for k, (sh, _) in enumerate(layouts):
+        groups.setdefault((sh.method, sh.rotation), []).append(k)
+    for (method, rotation), ks in groups.items():
+        sel = np.isin(owner, ks)
+        x, y, _ = footprint_points(K_image, centers[sel], pts[sel], focal[sel], size[sel], method, rotation)
+        corners[sel] = np.stack([x, y], -1)
+    inverses: dict[int, np.ndarray] = {}
+
+    def homographies(p: np.ndarray) -> np.ndarray:
+        out = []
+        for g in p:
+            k = int(owner[g])
+            if k not in inverses:
+                inverses[k] = np.linalg.inv(_patch_to_image(K_image, layouts[k][1], layouts[k][0]))
+            out.append(inverses[k][local[g]])
+        return np.stack(out)
+
+    lo, hi = _spans(image_size, step, corners, homographies, size)
+    return lo, hi, owner
+
+
+def _coverages(K_image, image_size, step: int, layouts: Sequence[tuple[_Shape, np.ndarray]]) -> list[float]:
+    """``_coverage`` of many layouts on the ``step`` grid, counted per column (``footprints``), not rasterised."""
+    if not layouts:
+        return []
+    lo, hi, owner = _layouts_spans(K_image, image_size, step, layouts)
+    rows = len(range(0, image_size[0], step))
+    total = rows * lo.shape[1]
+    width = int(np.bincount(owner).max())
+    slot = np.concatenate([np.arange(len(cs)) for _, cs in layouts])
+    lo_p = np.full((width, len(layouts), lo.shape[1]), rows, np.int64)
+    hi_p = np.full((width, len(layouts), lo.shape[1]), -1, np.int64)
+    lo_p[slot, owner], hi_p[slot, owner] = lo, hi
+    counts = union_counts(lo_p, hi_p).sum(axis=1)
+    return [float(v / total) for v in counts]
+
+
+def _coverage_fast(K_image, image_size, step: int, shape: _Shape, centers: np.ndarray) -> float:
+    """``_coverage`` of one layout on the ``step`` grid (``_coverages``)."""
+    return _coverages(K_image, image_size, step, [(shape, centers)])[0]
+
+
+def _seen_fast(K_image, image_size, step: int, shape: _Shape, centers: np.ndarray) -> np.ndarray:
+    """``_seen`` on the ``step`` grid as a (rows, cols) map, from the per-column spans."""
+    lo, hi, _ = _layouts_spans(K_image, image_size, step, [(shape, centers)])
+    return union_mask(lo, hi, len(range(0, image_size[0], step)))
+
+
+def layout_coverage(layout: PatchLayout, step: int = 1) -> float:
+    """``coverage_mask(layout, step).mean()`` of a homography layout, counted per column instead of rasterised."""
+    size = np.array([p.size for p in layout.patches], np.float64)
+    Hs = np.stack([p.H for p in layout.patches])
+    corners = []
+    for p, Hm in zip(layout.patches, Hs):
+        c = np.concatenate([patch_corners(p.size), np.ones((4, 1))], 1)
+        q = c @ np.linalg.inv(Hm).T
+        corners.append(q[:, :2] / q[:, 2:3])
+    lo, hi = _spans(layout.image_size, step, np.stack(corners), lambda p: Hs[p], size)
+    total = len(range(0, layout.image_size[0], step)) * len(range(0, layout.image_size[1], step))
+    return float(union_counts(lo, hi).sum() / total)
+
+
 def _grid(image_size: tuple[int, int], step: int) -> np.ndarray:
     H_img, W_img = image_size
     X, Y = np.meshgrid(np.arange(0, W_img, step, dtype=np.float64), np.arange(0, H_img, step, dtype=np.float64))
@@ -301,36 +609,6 @@ def enclosed_holes(seen: np.ndarray) -> int:
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     inner = np.isin(labels, border, invert=True) & ~seen
     return int(inner.sum())
-
-
-def _place(K_image, image_size, shape, padding, rows: int, num_patches: Optional[int],
-           row_y: Optional[float], spread: float = 0.7) -> Optional[np.ndarray]:
-    """Centres of a layout of this shape, or None when no centre is admissible.
-
-    One row sits at ``row_y``, by default the middle of the admissible centre rows on the
-    principal column (where the keystones of the side patches have the most room). Several
-    rows are spaced uniformly over ``spread`` of that admissible range, around its middle.
-    """
-    col = _column_interval(K_image, image_size, shape, padding)
-    if col is None:
-        return None
-    if rows == 1:
-        ys = [min(max((col[0] + col[1]) / 2 if row_y is None else row_y, col[0]), col[1])]
-    else:
-        mid, half = (col[0] + col[1]) / 2, spread * (col[1] - col[0]) / 2
-        ys = list(np.linspace(mid - half, mid + half, rows))
-    out = []
-    for y in ys:
-        iv = _interval(K_image, image_size, shape, padding, along="x", at=y)
-        if iv is None:
-            return None
-        out.append(_row_centers(K_image, shape, iv, y, num_patches))
-    return np.concatenate(out)
-
-
-def _column_interval(K_image, image_size, shape, padding) -> Optional[tuple[float, float]]:
-    cx = min(max(float(K_image[0, 2]), 0.0), image_size[1] - 1.0)
-    return _interval(K_image, image_size, shape, padding, along="y", at=cx)
 
 
 def _round_to(v: float, stride: int) -> int:
@@ -547,21 +825,16 @@ def _plan_homography_layout(image_size, K_image, c: InputConstraints, method: Me
     else:
         shapes = _candidate_shapes(K_image, image_size, c, method, patch_size, focal, rotation, rows, budget, over)
     step = max(1, min(image_size) // 48)
-    grid = _grid(image_size, step)
     f_img = float(K_image[1, 1])
-    scored = []
-    for shape in shapes:
-        centers = _place(K_image, image_size, shape, padding, rows, num_patches, None)
-        if centers is None:
-            continue
-        cov = _coverage(K_image, shape, centers, grid)
-        scored.append((cov, shape, centers))
+    placed = _place_many(K_image, image_size, padding, rows, num_patches, [(sh, None, 0.7) for sh in shapes])
+    kept = [(sh, cs) for sh, cs in zip(shapes, placed) if cs is not None]
+    scored = [(cov, sh, cs) for cov, (sh, cs) in zip(_coverages(K_image, image_size, step, kept), kept)]
     if not scored:
         raise ValueError(_no_footprint_message(image_size, K_image, shapes, padding, method))
     scored.sort(key=lambda s: -s[0])
-    refine = _best_row if rows == 1 else _best_spread
-    scored = [(refine(K_image, image_size, s[1], padding, num_patches, s[2], grid, rows),) for s in scored[:_REFINED]]
-    scored = [(cov, _preference(sh, c, f_img), sh, cs) for (cov, sh, cs), in scored]
+    refine = _best_rows if rows == 1 else _best_spreads
+    scored = refine(K_image, image_size, padding, num_patches, scored[:_REFINED], step, rows)
+    scored = [(cov, _preference(sh, c, f_img), sh, cs) for cov, sh, cs in scored]
     scored = [s for s in scored if s[0] >= 0]
     if not scored:
         raise ValueError(f"no admissible layout of {rows} rows without enclosed holes for the {image_size[0]}x"
@@ -582,7 +855,7 @@ def _plan_homography_layout(image_size, K_image, c: InputConstraints, method: Me
     # every pixel up to about 1 Mpx, a regular sample of them above (a full-resolution mask of an 8000x8000
     # image took over a minute and 1.5 GB)
     cov_step = max(1, int(math.sqrt(image_size[0] * image_size[1] / 1e6)))
-    object.__setattr__(layout, "coverage", float(coverage_mask(layout, cov_step).mean()))
+    object.__setattr__(layout, "coverage", layout_coverage(layout, cov_step))
     object.__setattr__(layout, "model_view", _model_view(layout, c))
     return layout
 
@@ -595,38 +868,56 @@ def _preference(shape: _Shape, c: InputConstraints, f_img: float) -> tuple:
     return resize, abs(math.log(shape.focal / f_img)), abs(w / h - PREFERRED_ASPECT), -h
 
 
-def _best_spread(K_image, image_size, shape, padding, num_patches, centers, grid, rows):
-    """(coverage, shape, centres) of the best spacing of several rows for this shape."""
-    options = []
-    for spread in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0):
-        cand = _place(K_image, image_size, shape, padding, rows, num_patches, None, spread)
-        if cand is not None:
-            options.append((_coverage(K_image, shape, cand, grid), cand))
-    fine = _grid(image_size, 2)
-    fine_shape = ((image_size[0] + 1) // 2, (image_size[1] + 1) // 2)
-    for cov, cand in sorted(options, key=lambda o: -o[0])[:3]:
-        if not enclosed_holes(_seen(K_image, shape, cand, fine).reshape(fine_shape)):
-            return cov, shape, cand
-    return -1.0, shape, centers
+#: The row spreads (share of the admissible centre rows) that layouts of several rows try.
+_SPREADS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 
-def _best_row(K_image, image_size, shape, padding, num_patches, centers, grid, rows=1):
-    """(coverage, shape, centres) of the best single row for this shape: a coarse then a fine scan."""
-    best = (_coverage(K_image, shape, centers, grid), shape, centers)
-    col = _column_interval(K_image, image_size, shape, padding)
-    if col is None or col[1] - col[0] < 1:
-        return best
-    lo, hi = col
+def _best_spreads(K_image, image_size, padding, num_patches, top, step: int, rows: int) -> list[tuple]:
+    """(coverage, shape, centres) per ranked (coverage, shape, centres) of several rows: the best spacing of the
+    rows whose layout has no enclosed hole (on the grid of every second pixel), coverage -1 when none has."""
+    requests = [(sh, None, spread) for _, sh, _ in top for spread in _SPREADS]
+    placed = _place_many(K_image, image_size, padding, rows, num_patches, requests)
+    kept = [(req[0], cand) for req, cand in zip(requests, placed) if cand is not None]
+    covs = iter(_coverages(K_image, image_size, step, kept))
+    out = []
+    for k, (_, shape, centers) in enumerate(top):
+        options = [(next(covs), cand) for cand in placed[k * len(_SPREADS): (k + 1) * len(_SPREADS)]
+                   if cand is not None]
+        for cov, cand in sorted(options, key=lambda o: -o[0])[:3]:
+            if not enclosed_holes(_seen_fast(K_image, image_size, 2, shape, cand)):
+                out.append((cov, shape, cand))
+                break
+        else:
+            out.append((-1.0, shape, centers))
+    return out
+
+
+def _best_rows(K_image, image_size, padding, num_patches, top, step: int, rows: int = 1) -> list[tuple]:
+    """(coverage, shape, centres) per ranked (coverage, shape, centres) of one row: the best row, a coarse then a
+    fine scan of 9 rows over the admissible centre rows (a row wins when it adds more than 1e-4)."""
+    best = list(top)
+    cols = _intervals(K_image, image_size, padding, [(sh, "y", _principal_column(K_image, image_size))
+                                                     for _, sh, _ in top])
+    live = [k for k, col in enumerate(cols) if col is not None and col[1] - col[0] >= 1]
+    bounds = {k: cols[k] for k in live}
     for _ in range(2):
-        for y in np.linspace(lo, hi, 9):
-            cand = _place(K_image, image_size, shape, padding, 1, num_patches, float(y))
-            if cand is None:
-                continue
-            cov = _coverage(K_image, shape, cand, grid)
-            if cov > best[0] + 1e-4:
-                best = (cov, shape, cand)
-        y0, step = best[2][0, 1], (hi - lo) / 8
-        lo, hi = max(col[0], y0 - step), min(col[1], y0 + step)
+        ys = {k: np.linspace(bounds[k][0], bounds[k][1], 9) for k in live}
+        requests = [(top[k][1], float(y), 0.7) for k in live for y in ys[k]]
+        placed = _place_many(K_image, image_size, padding, 1, num_patches, requests)
+        kept = [(req[0], cand) for req, cand in zip(requests, placed) if cand is not None]
+        covs = iter(_coverages(K_image, image_size, step, kept))
+        placed_it = iter(placed)
+        for k in live:
+            shape = top[k][1]
+            for cand in (next(placed_it) for _ in ys[k]):
+                if cand is None:
+                    continue
+                cov = next(covs)
+                if cov > best[k][0] + 1e-4:
+                    best[k] = (cov, shape, cand)
+            lo, hi = bounds[k]
+            y0, dy = best[k][2][0, 1], (hi - lo) / 8
+            bounds[k] = (max(cols[k][0], y0 - dy), min(cols[k][1], y0 + dy))
     return best
 
 

@@ -202,17 +202,18 @@ class PatchFootprint:
 @dataclass(frozen=True, eq=False)
 class MergeGeometry:
     """Per patch its ``PatchFootprint`` (None where it reaches no source pixel), for one layout, device, dtype,
-    weight and output ``depth_kind``."""
+    weight and output ``depth_kind``; ``count`` (H, W) in ``dtype``: how many patches see each source pixel."""
 
     image_size: tuple[int, int]
     patch_size: tuple[int, int]
     depth_kind: DepthKind
     dtype: torch.dtype
     footprints: tuple[Optional[PatchFootprint], ...]
+    count: torch.Tensor
 
     @property
     def nbytes(self) -> int:
-        return sum(_nbytes(f.weight, f.index, f.factor) for f in self.footprints if f is not None)
+        return _nbytes(self.count) + sum(_nbytes(f.weight, f.index, f.factor) for f in self.footprints if f is not None)
 
     def __len__(self) -> int:
         return len(self.footprints)
@@ -317,6 +318,7 @@ def _build_merge(layout: PatchLayout, device: torch.device, dtype: torch.dtype, 
             index, patch_box = flat.to(torch.int32), None
         parts.append((box, ok, lw, index, patch_box, factor))
     footprints = []
+    count = torch.zeros((H_img, W_img), dtype=dtype, device=device)
     for part in parts:
         if part is None:
             footprints.append(None)
@@ -324,8 +326,9 @@ def _build_merge(layout: PatchLayout, device: torch.device, dtype: torch.dtype, 
         box, ok, lw, index, patch_box, factor = part
         rel = (lw - m[box]).clamp_min(LOG_WEIGHT_FLOOR)
         wgt = torch.where(ok, torch.exp(rel), torch.zeros_like(rel)).to(dtype)
+        count[box] += ok.to(dtype)
         footprints.append(PatchFootprint(box, wgt, index, patch_box, None if factor is None else factor.to(dtype)))
-    return MergeGeometry(layout.image_size, layout.patch_size, kind, dtype, tuple(footprints))
+    return MergeGeometry(layout.image_size, layout.patch_size, kind, dtype, tuple(footprints), count)
 
 
 def merge_geometry(layout: PatchLayout, device=None, dtype: torch.dtype = torch.float32, *,

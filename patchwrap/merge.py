@@ -19,7 +19,8 @@ from .depth_kinds import DepthKind
 from .layout_geometry import MergeGeometry, footprint_box, merge_geometry
 from .patch_camera import PatchLayout
 
-__all__ = ["merge_patches", "MergedDepth", "Weight", "footprint_box", "DepthAccumulator", "clean_depth"]
+__all__ = ["merge_patches", "MergedDepth", "Weight", "footprint_box", "DepthAccumulator", "clean_depth",
+           "complete_patches"]
 
 Weight = Union[Literal["gaussian", "uniform"], Callable[[torch.Tensor, torch.Tensor, int, int], torch.Tensor]]
 
@@ -39,27 +40,28 @@ class MergedDepth:
 class DepthAccumulator:
     """Streaming merge of one image: ``add`` patch depths in any order and batches, then ``result``.
 
-    Reads everything geometric from a ``MergeGeometry`` (cached per layout), so a patch costs a dozen elementwise
-    operations over its box and no per-pixel geometry. Weights are normalised by the strongest patch at each
-    pixel (precomputed, so no running maximum is needed) and accumulated with West's weighted update of the mean
-    and the sum of squared deviations: the spread needs no second pass and no reference depth. Memory is four
+    Reads everything geometric from a ``MergeGeometry`` (cached per layout), so a patch costs under a dozen
+    elementwise operations over its box and no per-pixel geometry. Weights are normalised by the strongest patch at
+    each pixel (precomputed, so no running maximum is needed) and accumulated with West's weighted update of the
+    mean and the sum of squared deviations: the spread needs no second pass and no reference depth. The coverage
+    starts from the geometry's count and only patches with missing depth correct it. Memory is three or four
     (H, W) maps whatever the number of patches.
     """
 
     def __init__(self, geometry: MergeGeometry) -> None:
         self.geometry = geometry
-        H_img, W_img = geometry.image_size
-        dtype = geometry.dtype
-        device = geometry.footprints[0].weight.device if any(f is not None for f in geometry.footprints) else None
+        count = geometry.count
         # the weight sum starts at the smallest normal float: a pixel no patch reached divides 0 by it, not 0 by 0
-        self._weight = torch.full((H_img, W_img), torch.finfo(dtype).tiny, dtype=dtype, device=device)
-        self._mean = torch.zeros((H_img, W_img), dtype=dtype, device=device)
-        self._m2 = torch.zeros_like(self._mean)
-        self._count = torch.zeros_like(self._mean)
+        self._weight = torch.full_like(count, torch.finfo(count.dtype).tiny)
+        self._mean = torch.zeros_like(count)
+        self._m2 = torch.zeros_like(count)
+        self._missing: Optional[torch.Tensor] = None
 
-    def add(self, i: int, depth: torch.Tensor, confidence: Optional[torch.Tensor] = None) -> None:
+    def add(self, i: int, depth: torch.Tensor, confidence: Optional[torch.Tensor] = None, *,
+            complete: bool = False) -> None:
         """Merge patch ``i``'s (h, w) z-depth: finite and > 0 where predicted, 0 elsewhere (``clean_depth``), in the
-        geometry's dtype; ``confidence`` (h, w) finite >= 0 multiplies its weights."""
+        geometry's dtype; ``confidence`` (h, w) finite >= 0 multiplies its weights. ``complete``: the caller knows
+        every pixel of ``depth`` is > 0 (nothing to mask)."""
         fp = self.geometry.footprints[i]
         if fp is None:
             return
@@ -71,11 +73,15 @@ class DepthAccumulator:
             flat = fp.index.view(-1)
             zp = depth.reshape(-1).index_select(0, flat).view(fp.index.shape)
             c = None if confidence is None else confidence.reshape(-1).index_select(0, flat).view(fp.index.shape)
-        wv = fp.weight * torch.sign(zp)
-        if c is not None:
-            wv = wv * c
+        wv = fp.weight
+        if not complete or c is not None:
+            wv = wv * torch.sign(zp)
+            if c is not None:
+                wv = wv * c
+            if self._missing is None:
+                self._missing = torch.zeros_like(self._weight)
+            self._missing[box].add_(torch.sign(fp.weight).sub_(torch.sign(wv)))
         z = zp if fp.factor is None else zp * fp.factor
-        self._count[box].add_(torch.sign(wv))
         total = self._weight[box]
         total.add_(wv)
         mean = self._mean[box]
@@ -85,10 +91,21 @@ class DepthAccumulator:
 
     def result(self) -> MergedDepth:
         """The merged map (``MergedDepth``); float32 depth and spread."""
-        count = self._count.to(torch.int32)
-        valid = self._count.bool()
-        spread = (self._m2 / self._weight).clamp_min_(0).sqrt_()
-        return MergedDepth(self._mean.float(), valid, count, spread.float())
+        count = self.geometry.count if self._missing is None else self.geometry.count - self._missing
+        # M2 >= 0 by construction; sqrt(var + tiny) - sqrt(tiny) is exactly 0 where var is, and avoids the slow
+        # path some vectorised sqrt kernels take on zeros (most pixels: one patch)
+        tiny = torch.finfo(self._weight.dtype).tiny
+        root_tiny = torch.full((1,), tiny, dtype=self._weight.dtype, device=self._weight.device).sqrt_()
+        spread = (self._m2 / self._weight).add_(tiny).sqrt_().sub_(root_tiny)
+        return MergedDepth(self._mean.float(), count.bool(), count.to(torch.int32), spread.float())
+
+
+def complete_patches(depths: torch.Tensor) -> list[bool]:
+    """Per patch of (n, h, w) clean depths, whether every pixel is > 0, where reading that is free (CPU tensors);
+    on other devices all False (the merge then masks, and no host synchronisation is spent)."""
+    if depths.device.type != "cpu":
+        return [False] * depths.shape[0]
+    return (torch.sign(depths).flatten(1).sum(1) == depths[0].numel()).tolist()
 
 
 def clean_depth(depth: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -140,6 +157,7 @@ def merge_patches(
     accumulator = DepthAccumulator(geometry)
     depths = clean_depth(patch_depths, acc)
     conf = None if confidence is None else clean_depth(confidence.to(patch_depths.device), acc)
+    complete = complete_patches(depths)
     for i in range(N):
-        accumulator.add(i, depths[i], None if conf is None else conf[i])
+        accumulator.add(i, depths[i], None if conf is None else conf[i], complete=complete[i])
     return accumulator.result()

@@ -31,7 +31,7 @@ from .fov import DEFAULT_UNDISTORT_FOV
 from .geometry import DEFAULT_DOWN, Rotation
 from .layout import Method, PatchLayout, _plan_layout, input_scale
 from .layout_geometry import merge_geometry, sampling_geometry
-from .merge import DepthAccumulator, MergedDepth, Weight, clean_depth
+from .merge import DepthAccumulator, MergedDepth, Weight, clean_depth, complete_patches
 from .model_input import plan_model_input
 from .validation import check_cameras_batch, check_image, check_image_range, check_layout_options, check_max_patch_pixels
 
@@ -227,12 +227,13 @@ def predict_patches(
             if not full:
                 d.mul_(valid)
             n_bad = n_bad + (n_valid - torch.sign(d).sum().to(torch.int64))
+            complete = complete_patches(d)
             if c is not None:
                 c = clean_depth(tf.output(c, K_in, is_depth=False), torch.float32)
             k = 0
             for j, i0, i1 in segments:
                 for i in range(i0, i1):
-                    accumulators[j].add(i, d[k], None if c is None else c[k])
+                    accumulators[j].add(i, d[k], None if c is None else c[k], complete=complete[k])
                     k += 1
         for b, acc in zip(members, accumulators):
             results[b] = acc.result()

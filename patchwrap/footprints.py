@@ -1,0 +1,191 @@
+"""Analytic footprints of pinhole patch cameras, for the layout planner (DESIGN.md "Layout").
+
+The footprint of a warp patch in the image is the image of its corners under H^-1 = K_image R^T K_patch^-1,
+a convex quadrilateral in front of the camera; a crop's is an axis-aligned box. Here they are evaluated in
+closed form for many patch centres at once (no rotation matrices, no trigonometry), and the pixels a set of
+patches sees are counted per image column as unions of intervals instead of being rasterised.
+
+Every decision is returned with an ``unsure`` flag: a value within ``EPS`` of its threshold is not decided
+here, and the caller decides it with the rasterising reference, so the results equal the reference's.
+
+Convention: image pixels with integer centres (an image of width W spans x in [-0.5, W - 0.5]); K_image
+float64 3x3; centres (..., 2) image pixels (x, y); a patch of size (h, w) at focal f' has the principal
+point ((w - 1) / 2, (h - 1) / 2) (``geometry.patch_intrinsics``) and R = R_patch_from_image of
+``geometry.rotations_toward``; patch points are patch pixels (u, v).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+__all__ = ["EPS", "footprint_points", "admit_points", "line_admissible", "column_spans", "union_counts", "union_mask"]
+
+#: Distance (pixels) to a threshold below which a float decision is left to the rasterising reference.
+EPS = 1e-7
+_EPS_Z = 1e-9
+_TOL = 1e-6
+_ADMIT = 12
+
+
+def footprint_points(K_image: np.ndarray, centers: np.ndarray, points: np.ndarray, focal: np.ndarray,
+                     size: np.ndarray, method: Literal["warp", "crop"], rotation: str
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Image positions of patch points for many patches: (x, y, z) each of shape (..., P).
+
+    Convention: ``centers`` (..., 2) image pixels; ``points`` (..., P, 2) patch pixels (u, v); ``focal``
+    (...,) f' and ``size`` (..., 2) (h, w), broadcast against the centres' leading dimensions; z > 0 means in
+    front of the image camera (x and y are then pixels; z is the homogeneous scale, K_image's last row
+    (0, 0, 1) times the ray). ``rotation`` "upright" or "paper" as ``geometry.rotations_toward``; a crop's
+    patch pixel (u, v) is the image pixel (x0 + u, y0 + v).
+    """
+    u, v = points[..., 0], points[..., 1]
+    h, w = size[..., 0], size[..., 1]
+    if method == "crop":
+        x0 = np.floor(centers[..., 0] - (w - 1) / 2 + 0.5)
+        y0 = np.floor(centers[..., 1] - (h - 1) / 2 + 0.5)
+        x = u + x0[..., None]
+        y = v + y0[..., None]
+        return x, y, np.ones_like(x)
+    K = K_image
+    dx = (centers[..., 0] - K[0, 2]) / K[0, 0]
+    dy = (centers[..., 1] - K[1, 2]) / K[1, 1]
+    m = np.sqrt(1.0 + dx * dx + dy * dy)
+    if rotation == "upright":
+        n = np.sqrt(1.0 + dx * dx)
+        mn = m * n
+        r0 = (1.0 / n, 0.0, -dx / n)
+        r1 = (-dx * dy / mn, n / m, -dy / mn)
+    elif rotation == "paper":
+        k = np.sqrt(1.0 + dy * dy)
+        sx, cx = dx / m, k / m
+        r0 = (cx, -sx * dy / k, -sx / k)
+        r1 = (0.0, 1.0 / k, -dy / k)
+    else:
+        raise ValueError(f"rotation must be 'upright' or 'paper', got {rotation!r}")
+    r2 = (dx / m, dy / m, 1.0 / m)
+    a = (u - ((w - 1) / 2)[..., None]) / focal[..., None]
+    b = (v - ((h - 1) / 2)[..., None]) / focal[..., None]
+
+    def comp(i: int) -> np.ndarray:
+        return a * np.asarray(r0[i])[..., None] + b * np.asarray(r1[i])[..., None] + np.asarray(r2[i])[..., None]
+
+    q = (comp(0), comp(1), comp(2))
+    X = K[0, 0] * q[0] + K[0, 1] * q[1] + K[0, 2] * q[2]
+    Y = K[1, 0] * q[0] + K[1, 1] * q[1] + K[1, 2] * q[2]
+    Z = K[2, 0] * q[0] + K[2, 1] * q[1] + K[2, 2] * q[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return X / Z, Y / Z, Z
+
+
+def admit_points(size: np.ndarray, padding: float) -> np.ndarray:
+    """Patch points (L, P, 2) the admissibility rule tests for L sizes (L, 2): the four outer corners with
+    ``padding`` 0, else an ``_ADMIT`` x ``_ADMIT`` grid of cell centres (``layout.admissible``)."""
+    h, w = size[:, 0].astype(np.float64), size[:, 1].astype(np.float64)
+    if padding <= 0:
+        xs = np.stack([-0.5 + 0 * w, w - 0.5, w - 0.5, -0.5 + 0 * w], 1)
+        ys = np.stack([-0.5 + 0 * h, -0.5 + 0 * h, h - 0.5, h - 0.5], 1)
+        return np.stack([xs, ys], -1)
+    t = (np.arange(_ADMIT) + 0.5) / _ADMIT
+    gx = t[None, :] * w[:, None] - 0.5
+    gy = t[None, :] * h[:, None] - 0.5
+    X = np.broadcast_to(gx[:, None, :], (len(w), _ADMIT, _ADMIT))
+    Y = np.broadcast_to(gy[:, :, None], (len(h), _ADMIT, _ADMIT))
+    return np.stack([X.reshape(len(w), -1), Y.reshape(len(h), -1)], -1)
+
+
+def line_admissible(K_image: np.ndarray, image_size: tuple[int, int], centers: np.ndarray, focal: np.ndarray,
+                    size: np.ndarray, method: Literal["warp", "crop"], rotation: str, padding: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(ok, unsure), each (L, S) bool: whether centres (L, S, 2) of L patch shapes (``focal`` (L,), ``size``
+    (L, 2)) are admissible under ``layout.admissible``'s rule, and where that is left undecided (a tested
+    point within ``EPS`` of the image border or of the camera plane)."""
+    H_img, W_img = image_size
+    pts = admit_points(size, padding)[:, None]
+    x, y, z = footprint_points(K_image, centers, pts, focal[:, None], size[:, None], method, rotation)
+    front = z > _EPS_Z
+    behind = z <= -_EPS_Z
+    tol = _TOL if padding <= 0 else 0.0
+    with np.errstate(invalid="ignore"):
+        margin = np.minimum(np.minimum(x + 0.5 + tol, W_img - 0.5 + tol - x),
+                            np.minimum(y + 0.5 + tol, H_img - 0.5 + tol - y))
+    inside = front & (margin >= EPS)
+    outside = behind | (front & (margin <= -EPS))
+    undecided = ~(inside | outside)
+    if padding <= 0:
+        ok = inside.all(axis=-1)
+        unsure = ~ok & ~outside.any(axis=-1)
+        return ok, unsure
+    n = pts.shape[-2]
+    sure = inside.sum(axis=-1)
+    maybe = sure + undecided.sum(axis=-1)
+    ok_lo = 1.0 - sure / n <= padding + 1e-9
+    ok_hi = 1.0 - maybe / n <= padding + 1e-9
+    return ok_lo, ok_lo != ok_hi
+
+
+def column_spans(corners: np.ndarray, xs: np.ndarray, ys_step: int, rows: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per image column, the grid rows inside each of N convex footprints.
+
+    Convention: ``corners`` (N, 4, 2) image pixels, in order around the quadrilateral; grid columns at
+    ``xs`` (C,), grid rows at y = i * ``ys_step`` for i < ``rows``. Returns (lo, hi, cand_lo, cand_hi), each
+    (N, C) int: rows lo..hi are inside for sure, rows cand_lo..cand_hi may be (the others are outside for
+    sure); an empty range has lo > hi. The rows of cand_lo..cand_hi outside lo..hi are left to the caller.
+    """
+    x = xs[None, :, None]
+    a = corners[:, None, :, :]
+    b = np.roll(corners, -1, axis=1)[:, None, :, :]
+    ax, ay, bx, by = a[..., 0], a[..., 1], b[..., 0], b[..., 1]
+    dxe = bx - ax
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (x - ax) / dxe
+        yc = ay + t * (by - ay)
+    hit = (t >= 0) & (t <= 1) & (dxe != 0)
+    lo_y = np.where(hit, yc, np.inf).min(axis=-1)
+    hi_y = np.where(hit, yc, -np.inf).max(axis=-1)
+    near_vertex = (np.abs(x - corners[:, None, :, 0]) < EPS).any(axis=-1)
+    ymin = corners[:, :, 1].min(axis=1)[:, None]
+    ymax = corners[:, :, 1].max(axis=1)[:, None]
+    lo_y = np.where(near_vertex, np.minimum(lo_y, ymin), lo_y)
+    hi_y = np.where(near_vertex, np.maximum(hi_y, ymax), hi_y)
+    s = float(ys_step)
+    with np.errstate(invalid="ignore"):
+        cand_lo = np.ceil((lo_y - EPS) / s)
+        cand_hi = np.floor((hi_y + EPS) / s)
+        sure_lo = np.ceil((lo_y + EPS) / s)
+        sure_hi = np.floor((hi_y - EPS) / s)
+    empty = ~np.isfinite(lo_y) | ~np.isfinite(hi_y) | (lo_y > hi_y + EPS)
+    sure_lo = np.where(near_vertex | empty, rows, sure_lo)
+    sure_hi = np.where(near_vertex | empty, -1, sure_hi)
+    cand_lo = np.where(empty, rows, cand_lo)
+    cand_hi = np.where(empty, -1, cand_hi)
+
+    def clip(v: np.ndarray, lo: int, hi: int) -> np.ndarray:
+        return np.clip(np.nan_to_num(v, nan=-1.0, posinf=rows, neginf=-1.0), lo, hi).astype(np.int64)
+
+    return clip(sure_lo, 0, rows), clip(sure_hi, -1, rows - 1), clip(cand_lo, 0, rows), clip(cand_hi, -1, rows - 1)
+
+
+def union_counts(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Sizes of the unions of integer ranges lo..hi (inclusive; empty when lo > hi) over axis 0: (...)."""
+    lo = np.where(hi >= lo, lo, np.iinfo(np.int64).max // 2)
+    order = np.argsort(lo, axis=0, kind="stable")
+    lo = np.take_along_axis(lo, order, 0)
+    hi = np.take_along_axis(hi, order, 0)
+    reach = np.maximum.accumulate(hi, axis=0)
+    prev = np.concatenate([np.full((1,) + hi.shape[1:], -1, np.int64), reach[:-1]], 0)
+    return np.maximum(0, hi - np.maximum(lo, prev + 1) + 1).sum(axis=0)
+
+
+def union_mask(lo: np.ndarray, hi: np.ndarray, rows: int) -> np.ndarray:
+    """(rows, C) bool: grid rows inside any range lo..hi (N, C) of their column."""
+    N, C = lo.shape
+    diff = np.zeros((C, rows + 1), np.int32)
+    keep = hi >= lo
+    cols = np.broadcast_to(np.arange(C), (N, C))[keep]
+    np.add.at(diff, (cols, lo[keep]), 1)
+    np.add.at(diff, (cols, hi[keep] + 1), -1)
+    return (np.cumsum(diff, axis=1)[:, :rows] > 0).T
+

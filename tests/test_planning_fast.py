@@ -1,0 +1,133 @@
+"""The planner's closed-form footprints against the rasterising references they replace (no timings here)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from patchwrap import coverage_mask, plan_layout
+from patchwrap import layout as L
+from patchwrap.footprints import column_spans, footprint_points
+from patchwrap.geometry import patch_corners
+
+KITTI_SIZE = (375, 1242)
+KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
+
+
+def random_camera(rng: np.random.Generator) -> tuple[tuple[int, int], np.ndarray]:
+    H, W = int(rng.integers(240, 900)), int(rng.integers(320, 1700))
+    f = float(rng.uniform(0.4, 1.3)) * W
+    K = np.array([[f * rng.uniform(0.98, 1.02), rng.uniform(-0.5, 0.5), rng.uniform(0.4, 0.6) * W],
+                  [0.0, f, rng.uniform(0.35, 0.65) * H], [0.0, 0.0, 1.0]])
+    return (H, W), K
+
+
+def random_shape(rng: np.random.Generator, size: tuple[int, int], K: np.ndarray, method: str = "warp",
+                 rotation: str = "upright") -> L._Shape:
+    h = int(rng.uniform(0.3, 0.95) * size[0])
+    w = int(h * rng.uniform(1.0, 2.0))
+    return L._Shape(method, (h, w), float(K[1, 1]) * float(rng.uniform(0.7, 1.2)), rotation)
+
+
+@pytest.mark.parametrize("rotation", ["upright", "paper"])
+def test_closed_form_footprints_equal_the_homography(rotation):
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        size, K = random_camera(rng)
+        shape = random_shape(rng, size, K, rotation=rotation)
+        centers = rng.uniform([0, 0], [size[1], size[0]], (40, 2))
+        xy, z = L._map(L._patch_to_image(K, centers, shape),
+                       np.concatenate([patch_corners(shape.size), np.ones((4, 1))], 1))
+        x, y, zz = footprint_points(K, centers, patch_corners(shape.size)[None], np.full(40, shape.focal),
+                                    np.tile(np.asarray(shape.size, float), (40, 1)), "warp", rotation)
+        front = z > 1e-3
+        assert np.array_equal(front, zz > 1e-3)
+        assert np.allclose(x[front], xy[..., 0][front], atol=1e-7)
+        assert np.allclose(y[front], xy[..., 1][front], atol=1e-7)
+
+
+@pytest.mark.parametrize("method,rotation,padding", [("warp", "upright", 0.0), ("warp", "upright", 0.1),
+                                                     ("warp", "paper", 0.0), ("crop", "upright", 0.25)])
+def test_batched_intervals_equal_the_sampling_reference(method, rotation, padding):
+    """Every admissible range of centres, along rows and columns, is bitwise the reference's."""
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        size, K = random_camera(rng)
+        shapes = [random_shape(rng, size, K, method, rotation) for _ in range(5)]
+        queries = [(sh, along, float(rng.uniform(0, size[0] if along == "x" else size[1])))
+                   for sh in shapes for along in ("x", "y")]
+        fast = L._solve_intervals(K, size, padding, queries)
+        slow = [L._solve_interval(K, size, sh, padding, along=along, at=at) for sh, along, at in queries]
+        assert fast == slow
+
+
+def test_admissible_ranges_match_a_dense_brute_force_check():
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        size, K = random_camera(rng)
+        shape = random_shape(rng, size, K)
+        y = (size[0] - 1) / 2
+        iv = L._solve_intervals(K, size, 0.0, [(shape, "x", y)])[0]
+        xs = np.linspace(-0.5, size[1] - 0.5, 4001)
+        ok = L._admissible(K, size, np.stack([xs, np.full_like(xs, y)], 1), shape, 0.0)
+        if iv is None:
+            assert not ok.any()
+            continue
+        inside = (xs >= iv[0] + 0.01) & (xs <= iv[1] - 0.01)
+        outside = (xs < iv[0] - 0.01) | (xs > iv[1] + 0.01)
+        assert ok[inside].all() and not ok[outside].any()
+
+
+@pytest.mark.parametrize("method", ["warp", "crop"])
+def test_counted_coverage_equals_the_rasterised_count(method):
+    rng = np.random.default_rng(3)
+    for _ in range(8):
+        size, K = random_camera(rng)
+        shape = random_shape(rng, size, K, method)
+        n = int(rng.integers(1, 6))
+        centers = np.stack([rng.uniform(0.2, 0.8, n) * size[1], rng.uniform(0.3, 0.7, n) * size[0]], 1)
+        for step in (1, 3, 7):
+            grid = L._grid(size, step)
+            assert L._coverage_fast(K, size, step, shape, centers) == L._coverage(K, shape, centers, grid)
+        rows, cols = len(range(0, size[0], 2)), len(range(0, size[1], 2))
+        assert np.array_equal(L._seen_fast(K, size, 2, shape, centers),
+                              L._seen(K, shape, centers, L._grid(size, 2)).reshape(rows, cols))
+
+
+def test_column_spans_are_within_a_pixel_of_the_rasterised_columns():
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        size, K = random_camera(rng)
+        shape = random_shape(rng, size, K)
+        centers = rng.uniform([0.3 * size[1], 0.4 * size[0]], [0.7 * size[1], 0.6 * size[0]], (3, 2))
+        M = L._patch_to_image(K, centers, shape)
+        xy, _ = L._map(M, np.concatenate([patch_corners(shape.size), np.ones((4, 1))], 1))
+        lo, hi, _, _ = column_spans(xy, np.arange(size[1], dtype=float), 1, size[0])
+        H = np.linalg.inv(M)
+        grid = L._grid(size, 1)
+        for k in range(3):
+            seen = L._inside_patch(grid @ H[k].T, shape.size).reshape(size)
+            assert np.abs(np.maximum(hi[k] - lo[k] + 1, 0) - seen.sum(axis=0)).max() <= 1
+
+
+def test_batched_rows_of_centres_equal_the_reference():
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        size, K = random_camera(rng)
+        items = []
+        for _ in range(4):
+            shape = random_shape(rng, size, K)
+            y = float(rng.uniform(0.4, 0.6) * size[0])
+            iv = L._solve_interval(K, size, shape, 0.0, along="x", at=y)
+            if iv is not None:
+                items.append((shape, iv, y))
+        fast = L._row_centers_many(K, items, None)
+        for (shape, iv, y), got in zip(items, fast):
+            assert np.array_equal(got, L._row_centers(K, shape, iv, y, None))
+
+
+@pytest.mark.parametrize("rows", [1, 2])
+def test_plan_coverage_is_the_rasterised_coverage(rows):
+    layout = plan_layout(KITTI_SIZE, KITTI_K, rows=rows)
+    assert layout.coverage == float(coverage_mask(layout).mean())
+    assert L.layout_coverage(layout, 3) == float(coverage_mask(layout, 3).mean())
