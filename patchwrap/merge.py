@@ -92,11 +92,11 @@ class DepthAccumulator:
     def result(self) -> MergedDepth:
         """The merged map (``MergedDepth``); float32 depth and spread."""
         count = self.geometry.count if self._missing is None else self.geometry.count - self._missing
-        # M2 >= 0 by construction; sqrt(var + tiny) - sqrt(tiny) is exactly 0 where var is, and avoids the slow
+        # M2 >= 0 up to rounding; sqrt(var + tiny) - sqrt(tiny) is exactly 0 where var is, and avoids the slow
         # path some vectorised sqrt kernels take on zeros (most pixels: one patch)
         tiny = torch.finfo(self._weight.dtype).tiny
         root_tiny = torch.full((1,), tiny, dtype=self._weight.dtype, device=self._weight.device).sqrt_()
-        spread = (self._m2 / self._weight).add_(tiny).sqrt_().sub_(root_tiny)
+        spread = (self._m2 / self._weight).clamp_min_(0).add_(tiny).sqrt_().sub_(root_tiny)
         return MergedDepth(self._mean.float(), count.bool(), count.to(torch.int32), spread.float())
 
 
