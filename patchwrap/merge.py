@@ -100,12 +100,15 @@ class DepthAccumulator:
         return MergedDepth(self._mean.float(), count.bool(), count.to(torch.int32), spread.float())
 
 
-def complete_patches(depths: torch.Tensor) -> list[bool]:
-    """Per patch of (n, h, w) clean depths, whether every pixel is > 0, where reading that is free (CPU tensors);
-    on other devices all False (the merge then masks, and no host synchronisation is spent)."""
+def complete_patches(depths: torch.Tensor, positive: Optional[torch.Tensor] = None) -> list[bool]:
+    """Per patch of (n, h, w) clean depths, whether every pixel is > 0 (``positive``: the per-patch count of such
+    pixels, if known), where reading that is free (CPU tensors); on other devices all False (the merge then masks,
+    and no host synchronisation is spent)."""
     if depths.device.type != "cpu":
         return [False] * depths.shape[0]
-    return (torch.sign(depths).flatten(1).sum(1) == depths[0].numel()).tolist()
+    if positive is None:
+        positive = torch.sign(depths).flatten(1).sum(1)
+    return (positive == depths[0].numel()).tolist()
 
 
 def clean_depth(depth: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

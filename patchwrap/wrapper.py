@@ -226,8 +226,9 @@ def predict_patches(
             d = clean_depth(tf.output(d, K_in, is_depth=True), torch.float32)
             if not full:
                 d.mul_(valid)
-            n_bad = n_bad + (n_valid - torch.sign(d).sum().to(torch.int64))
-            complete = complete_patches(d)
+            positive = torch.sign(d).flatten(1).sum(1)
+            n_bad = n_bad + (n_valid - positive.sum().to(torch.int64))
+            complete = complete_patches(d, positive)
             if c is not None:
                 c = clean_depth(tf.output(c, K_in, is_depth=False), torch.float32)
             k = 0
