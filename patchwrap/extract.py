@@ -166,9 +166,9 @@ def sample_patches(source: torch.Tensor, geometry: SamplingGeometry, start: int,
                     out[k].copy_(fill.view(C, 1, 1).expand(C, h, w))
             out[k, :, pys, pxs] = source[:, ys, xs]
         return out
-    grid = geometry.grid[start:stop].reshape(1, n * h, w, 2)
-    sampled = F.grid_sample(source.unsqueeze(0), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    patches = sampled.view(C, n, h, w).transpose(0, 1).contiguous()
+    # one image read by n grids: an expanded (stride-0) batch gives contiguous (n, C, h, w) patches directly
+    patches = F.grid_sample(source.unsqueeze(0).expand(n, -1, -1, -1), geometry.grid[start:stop], mode="bilinear",
+                            padding_mode="zeros", align_corners=False)
     if fill is not None:
         outside = (~geometry.valid[start:stop]).unsqueeze(1).to(patches.dtype)
         patches.addcmul_(outside, fill.view(1, C, 1, 1))

@@ -202,18 +202,21 @@ class PatchFootprint:
 @dataclass(frozen=True, eq=False)
 class MergeGeometry:
     """Per patch its ``PatchFootprint`` (None where it reaches no source pixel), for one layout, device, dtype,
-    weight and output ``depth_kind``; ``count`` (H, W) in ``dtype``: how many patches see each source pixel."""
+    weight and output ``depth_kind``; ``coverage`` (H, W) int32: how many patches see each source pixel, and ``seen``
+    (H, W) bool: whether any does (what a merge with no missing depth returns)."""
 
     image_size: tuple[int, int]
     patch_size: tuple[int, int]
     depth_kind: DepthKind
     dtype: torch.dtype
     footprints: tuple[Optional[PatchFootprint], ...]
-    count: torch.Tensor
+    coverage: torch.Tensor
+    seen: torch.Tensor
 
     @property
     def nbytes(self) -> int:
-        return _nbytes(self.count) + sum(_nbytes(f.weight, f.index, f.factor) for f in self.footprints if f is not None)
+        patches = sum(_nbytes(f.weight, f.index, f.factor) for f in self.footprints if f is not None)
+        return _nbytes(self.coverage, self.seen) + patches
 
     def __len__(self) -> int:
         return len(self.footprints)
@@ -318,7 +321,7 @@ def _build_merge(layout: PatchLayout, device: torch.device, dtype: torch.dtype, 
             index, patch_box = flat.to(torch.int32), None
         parts.append((box, ok, lw, index, patch_box, factor))
     footprints = []
-    count = torch.zeros((H_img, W_img), dtype=dtype, device=device)
+    count = torch.zeros((H_img, W_img), dtype=torch.int32, device=device)
     for part in parts:
         if part is None:
             footprints.append(None)
@@ -326,9 +329,9 @@ def _build_merge(layout: PatchLayout, device: torch.device, dtype: torch.dtype, 
         box, ok, lw, index, patch_box, factor = part
         rel = (lw - m[box]).clamp_min(LOG_WEIGHT_FLOOR)
         wgt = torch.where(ok, torch.exp(rel), torch.zeros_like(rel)).to(dtype)
-        count[box] += ok.to(dtype)
+        count[box] += ok.to(torch.int32)
         footprints.append(PatchFootprint(box, wgt, index, patch_box, None if factor is None else factor.to(dtype)))
-    return MergeGeometry(layout.image_size, layout.patch_size, kind, dtype, tuple(footprints), count)
+    return MergeGeometry(layout.image_size, layout.patch_size, kind, dtype, tuple(footprints), count, count > 0)
 
 
 def merge_geometry(layout: PatchLayout, device=None, dtype: torch.dtype = torch.float32, *,

@@ -50,12 +50,14 @@ class DepthAccumulator:
 
     def __init__(self, geometry: MergeGeometry) -> None:
         self.geometry = geometry
-        count = geometry.count
+        dtype, device = geometry.dtype, geometry.coverage.device
         # the weight sum starts at the smallest normal float: a pixel no patch reached divides 0 by it, not 0 by 0
-        self._weight = torch.full_like(count, torch.finfo(count.dtype).tiny)
-        self._mean = torch.zeros_like(count)
-        self._m2 = torch.zeros_like(count)
+        maps = torch.zeros((3, *geometry.image_size), dtype=dtype, device=device)
+        self._weight, self._mean, self._m2 = maps[0].fill_(torch.finfo(dtype).tiny), maps[1], maps[2]
         self._missing: Optional[torch.Tensor] = None
+        # scratch for the per-patch temporaries: allocating them per patch costs more than the arithmetic
+        largest = max((f.weight.numel() for f in geometry.footprints if f is not None), default=0)
+        self._scratch = torch.empty((3, largest), dtype=dtype, device=device)
 
     def add(self, i: int, depth: torch.Tensor, confidence: Optional[torch.Tensor] = None, *,
             complete: bool = False) -> None:
@@ -81,23 +83,29 @@ class DepthAccumulator:
             if self._missing is None:
                 self._missing = torch.zeros_like(self._weight)
             self._missing[box].add_(torch.sign(fp.weight).sub_(torch.sign(wv)))
-        z = zp if fp.factor is None else zp * fp.factor
+        shape = fp.weight.shape
+        delta, ratio, after = (buf[: fp.weight.numel()].view(shape) for buf in self._scratch)
+        z = zp if fp.factor is None else torch.mul(zp, fp.factor, out=after)
         total = self._weight[box]
         total.add_(wv)
         mean = self._mean[box]
-        delta = z - mean
-        mean.addcmul_(wv / total, delta)
-        self._m2[box].addcmul_(wv, delta * (z - mean))
+        torch.sub(z, mean, out=delta)
+        mean.addcmul_(torch.div(wv, total, out=ratio), delta)
+        self._m2[box].addcmul_(wv, delta.mul_(torch.sub(z, mean, out=ratio)))
 
     def result(self) -> MergedDepth:
         """The merged map (``MergedDepth``); float32 depth and spread."""
-        count = self.geometry.count if self._missing is None else self.geometry.count - self._missing
-        # M2 >= 0 up to rounding; sqrt(var + tiny) - sqrt(tiny) is exactly 0 where var is, and avoids the slow
+        if self._missing is None:
+            coverage, valid = self.geometry.coverage.clone(), self.geometry.seen.clone()
+        else:
+            coverage = self.geometry.coverage - self._missing.to(torch.int32)
+            valid = coverage.bool()
+        # M2 >= 0 up to rounding; sqrt(max(var, tiny)) - sqrt(tiny) is exactly 0 where var is, and avoids the slow
         # path some vectorised sqrt kernels take on zeros (most pixels: one patch)
         tiny = torch.finfo(self._weight.dtype).tiny
         root_tiny = torch.full((1,), tiny, dtype=self._weight.dtype, device=self._weight.device).sqrt_()
-        spread = (self._m2 / self._weight).clamp_min_(0).add_(tiny).sqrt_().sub_(root_tiny)
-        return MergedDepth(self._mean.float(), count.bool(), count.to(torch.int32), spread.float())
+        spread = (self._m2 / self._weight).clamp_min_(tiny).sqrt_().sub_(root_tiny)
+        return MergedDepth(self._mean.float(), valid, coverage, spread.float())
 
 
 def complete_patches(depths: torch.Tensor, positive: Optional[torch.Tensor] = None) -> list[bool]:

@@ -217,18 +217,14 @@ def predict_patches(
             valid = _cat([sampling[j].valid[i0:i1] for j, i0, i1 in segments])
             n_valid = sum(sampling[j].valid_count[i0:i1].sum() for j, i0, i1 in segments)
             K_patch = _cat([sampling[j].K_patches[i0:i1] for j, i0, i1 in segments])
-            full = all(sampling[j].all_valid[i0:i1].all() for j, i0, i1 in segments)
+            seeing = [bool(v) for j, i0, i1 in segments for v in sampling[j].all_valid[i0:i1]]
             x = tf.images(patches)
             K_in = tf.intrinsics(K_patch)
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
                 out = model(x, K_in)
             d, c = _split_output(out, x.shape[0], tf.input_size, any_size=tf.output_resize is not None)
-            d = clean_depth(tf.output(d, K_in, is_depth=True), torch.float32)
-            if not full:
-                d.mul_(valid)
-            positive = torch.sign(d).flatten(1).sum(1)
-            n_bad = n_bad + (n_valid - positive.sum().to(torch.int64))
-            complete = complete_patches(d, positive)
+            d, bad, complete = _checked_depth(tf.output(d, K_in, is_depth=True), valid, seeing, n_valid)
+            n_bad = n_bad + bad
             if c is not None:
                 c = clean_depth(tf.output(c, K_in, is_depth=False), torch.float32)
             k = 0
@@ -255,6 +251,24 @@ def predict_patches(
             _warn(f"masking {n} patch pixels where the model returned non-finite or non-positive depth",
                   RuntimeWarning)
     return results  # type: ignore[return-value]
+
+
+def _checked_depth(d: torch.Tensor, valid: torch.Tensor, seeing: list[bool], n_valid: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor, list[bool]]:
+    """The model's (n, h, w) depth as the merge reads it: 0 outside the patch pixels that see the source and where
+    the value is not finite and > 0; with the count of such values at seeing pixels and, per patch, whether every
+    pixel holds a depth (``complete_patches``; ``seeing``: per patch, whether all its pixels see the source). On the
+    CPU, where reading a value costs nothing, a batch whose values are all finite and positive (the usual case)
+    skips the cleaning passes."""
+    d = d.float()
+    full = all(seeing)
+    if d.device.type == "cpu" and math.isfinite(float(d.sum())) and float(d.amin()) > 0:
+        return (d if full else d * valid), torch.zeros((), dtype=torch.int64), list(seeing)
+    d = clean_depth(d, torch.float32)
+    if not full:
+        d.mul_(valid)
+    positive = torch.sign(d).flatten(1).sum(1)
+    return d, n_valid - positive.sum().to(torch.int64), complete_patches(d, positive)
 
 
 def _cat(tensors: list[torch.Tensor]) -> torch.Tensor:
