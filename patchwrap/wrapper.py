@@ -167,7 +167,7 @@ def _input_scale(layout: PatchLayout, constraints: InputConstraints) -> float:
 
 def predict_patches(
     model: PatchModel,
-    images: torch.Tensor,
+    images: Union[torch.Tensor, Sequence[torch.Tensor]],
     layouts: Sequence[PatchLayout],
     *,
     constraints: InputConstraints,
@@ -178,7 +178,8 @@ def predict_patches(
     cache: bool = True,
     image_range: Optional[torch.Tensor] = None,
 ) -> list[MergedDepth]:
-    """Run ``model`` on every patch of ``layouts`` (one per image of ``images`` (B, 3, H, W)) and merge.
+    """Run ``model`` on every patch of ``layouts`` (one per image of ``images``: (B, 3, H, W), or B (3, H, W) tensors
+    of any sizes) and merge.
 
     The merged depth is of kind ``depth_kind`` (default: the source camera's, "z" for pinhole and OpenCV
     sources, "distance" for fisheyes and panoramas; ``depth_kinds.depth_kind_factor``).
@@ -201,9 +202,9 @@ def predict_patches(
     n_bad = torch.zeros((), dtype=torch.int64, device=device)
     for (size, scale, wrap), members in groups.items():
         crop = all(layouts[b].patches[0].is_crop for b in members)
-        member_images = images if members == list(range(len(images))) else images[members]
-        source = member_images.to(device) if crop else source_for_sampling(member_images.to(device), torch.float32, wrap)
-        fill = fill_values(constraints.pad_value, source.shape[1], torch.float32, device)
+        source = [images[b].to(device) if crop else source_for_sampling(images[b][None].to(device), torch.float32,
+                                                                        wrap)[0] for b in members]
+        fill = fill_values(constraints.pad_value, source[0].shape[0], torch.float32, device)
         sampling = [sampling_geometry(layouts[b], device, cache=cache) for b in members]
         accumulators = [DepthAccumulator(merge_geometry(layouts[b], device, weight=settings.weight,
                                                         depth_kind=depth_kind or default_depth_kind(layouts[b]),
@@ -251,6 +252,15 @@ def predict_patches(
             _warn(f"masking {n} patch pixels where the model returned non-finite or non-positive depth",
                   RuntimeWarning)
     return results  # type: ignore[return-value]
+
+
+def _camera_name(camera: Any) -> str:
+    """How errors name the camera argument: "camera" for patchwrap.cameras models, "K" for a pinhole matrix."""
+    if isinstance(camera, (Camera, dict)):
+        return "camera"
+    if isinstance(camera, (list, tuple)) and any(isinstance(c, Camera) for c in camera):
+        return "camera"
+    return "K"
 
 
 def _checked_depth(d: torch.Tensor, valid: torch.Tensor, seeing: list[bool], n_valid: torch.Tensor
@@ -433,11 +443,13 @@ class PatchWrapper:
         return layout
 
     def predict(self, image: Any, camera: Any = None, *, K: Any = None,
-                depth_kind: Optional[DepthKind] = None) -> DepthPrediction:
+                depth_kind: Optional[DepthKind] = None) -> Union[DepthPrediction, list[DepthPrediction]]:
         """Merged metric depth of ``image`` seen by ``camera``.
 
         ``image``: numpy (H, W, 3) uint8 RGB (or float in [0, 1]), torch (3, H, W) / (B, 3, H, W)
-        uint8 or float in [0, 1]. ``camera``: a pinhole 3x3 K (array/tensor, (B, 3, 3)), ``Intrinsics``, or
+        uint8 or float in [0, 1], or a list of single images of any sizes with a list of cameras (or one camera
+        for all), which returns a list of DepthPrediction; a batch or a list goes through one pipeline, its
+        images' patches sharing model calls. ``camera``: a pinhole 3x3 K (array/tensor, (B, 3, 3)), ``Intrinsics``, or
         any camera of ``patchwrap.cameras`` (``Fisheye``, ``Mei``, ``OpenCV``, ``Equirectangular``, or a list
         of B cameras); ``K=`` is the same argument under its pinhole name. ``depth_kind``: "z" or "distance"
         (default: the wrapper's, else the camera's: "z" for pinhole and OpenCV, "distance" for fisheyes and
@@ -451,21 +463,62 @@ class PatchWrapper:
             raise TypeError("predict() needs the camera: predict(image, K) with a 3x3 K, or a patchwrap.cameras camera")
         if depth_kind is not None and depth_kind not in ("z", "distance"):
             raise ValueError(f"depth_kind must be 'z', 'distance' or None, got {depth_kind!r}")
+        if isinstance(image, (list, tuple)):
+            return self._predict_list(image, camera, depth_kind)
         on_device = isinstance(image, torch.Tensor) and image.device.type != "cpu"
         batch, was_numpy, batched = check_image(image, "image", check_range=not on_device)
         image_range = torch.stack(torch.aminmax(batch)) if on_device and image.is_floating_point() else None
         H_img, W_img = batch.shape[-2:]
-        is_model = isinstance(camera, (Camera, dict)) or (isinstance(camera, (list, tuple)) and
-                                                           any(isinstance(c, Camera) for c in camera))
-        cams = check_cameras_batch(camera, batch.shape[0], (H_img, W_img), "camera" if is_model else "K")
+        cams = check_cameras_batch(camera, batch.shape[0], (H_img, W_img), _camera_name(camera))
         constraints = self.constraints
         layouts = [self._layout((H_img, W_img), k, constraints) for k in cams]
+        merged, kinds = self._run(batch, layouts, constraints, depth_kind, image_range)
+        return self._package(merged, layouts, image, was_numpy, batched, kinds[0])
+
+    def _predict_list(self, images: Sequence[Any], camera: Any, depth_kind: Optional[DepthKind]
+                      ) -> list[DepthPrediction]:
+        """``predict`` for a list of images of any sizes, one camera each (or one camera for all): one pipeline, the
+        patches of all images sharing model calls where their patch sizes agree; a DepthPrediction per image."""
+        if not images:
+            raise ValueError("image: got an empty list; give one or more images")
+        n = len(images)
+        if isinstance(camera, (list, tuple)) and len(camera) != n:
+            raise ValueError(f"camera: with a list of {n} images give one camera or a list of {n} cameras, "
+                             f"got a list of {len(camera)}")
+        per_image = list(camera) if isinstance(camera, (list, tuple)) else [camera] * n
+        constraints = self.constraints
+        tensors, layouts, formats, ranges = [], [], [], []
+        for i, (im, cam) in enumerate(zip(images, per_image)):
+            on_device = isinstance(im, torch.Tensor) and im.device.type != "cpu"
+            t, was_numpy, batched = check_image(im, f"image[{i}]", check_range=not on_device)
+            if batched:
+                raise ValueError(f"image[{i}]: a list holds single images, (H, W, 3) numpy or (3, H, W) tensors; "
+                                 f"got a batch of shape {tuple(im.shape)}")
+            if on_device and im.is_floating_point():
+                ranges.append(torch.stack(torch.aminmax(t)))
+            size = (int(t.shape[-2]), int(t.shape[-1]))
+            (k,) = check_cameras_batch(cam, 1, size, f"{_camera_name(cam)}[{i}]")
+            tensors.append(t[0])
+            layouts.append(self._layout(size, k, constraints))
+            formats.append(was_numpy)
+        image_range = None
+        if ranges:
+            r = torch.stack(ranges)
+            image_range = torch.stack([r[:, 0].min(), r[:, 1].max()])
+        merged, kinds = self._run(tensors, layouts, constraints, depth_kind, image_range, one_kind=False)
+        return [self._package([m], [lay], im, was_numpy, False, kind)
+                for m, lay, im, was_numpy, kind in zip(merged, layouts, images, formats, kinds)]
+
+    def _run(self, images: Any, layouts: list[PatchLayout], constraints: InputConstraints,
+             depth_kind: Optional[DepthKind], image_range: Optional[torch.Tensor], *, one_kind: bool = True
+             ) -> tuple[list[MergedDepth], list[str]]:
+        """predict_patches in eval mode and under no_grad, with the wrapper's warnings; (merged maps, the depth kind
+        of each). ``one_kind``: a batch, whose cameras must agree on their default kind."""
         kind = depth_kind or self.settings.depth_kind
-        kinds = {kind or default_depth_kind(lay) for lay in layouts}
-        if len(kinds) > 1:
+        kinds = [kind or default_depth_kind(lay) for lay in layouts]
+        if one_kind and len(set(kinds)) > 1:
             raise ValueError("the cameras of one batch default to different depth kinds: pass depth_kind='z' or "
                              "'distance'")
-        kind = kinds.pop()
         masked = [0]
 
         def on_masked(n: int) -> None:
@@ -474,7 +527,7 @@ class PatchWrapper:
         self._enter_eval()
         try:
             with torch.no_grad():
-                merged = predict_patches(self._call, batch, layouts, constraints=constraints,
+                merged = predict_patches(self._call, images, layouts, constraints=constraints,
                                          settings=self.settings, device=self.device, on_masked=on_masked,
                                          depth_kind=kind, image_range=image_range)
         finally:
@@ -485,8 +538,9 @@ class PatchWrapper:
             self._warn_once("invalid_depth", f"masking {masked[0]} patch pixels where the model returned non-finite "
                             "or non-positive depth (warned once per wrapper; the total so far is in "
                             "PatchWrapper.masked_pixels)", RuntimeWarning)
-        self._warn_kind(merged, layouts, kind)
-        return self._package(merged, layouts, image, was_numpy, batched, kind)
+        if "z" in kinds:
+            self._warn_kind(merged, [lay for lay, k in zip(layouts, kinds) if k == "z"], "z")
+        return merged, kinds
 
     def _warn_kind(self, merged: list[MergedDepth], layouts: list[PatchLayout], kind: str) -> None:
         if kind != "z":

@@ -340,3 +340,42 @@ def test_invalid_depth_advice_names_a_reachable_option():
 
     with pytest.raises(ValueError, match="from Python, build the PatchWrapper with invalid_depth='mask'"):
         PatchWrapper(nan_model, patch_size=(96, 144)).predict(np.zeros((*SIZE, 3), np.uint8), K)
+
+
+def test_a_list_of_images_of_any_sizes_goes_through_one_pipeline():
+    """Images of different sizes, one camera each (a pinhole K and a fisheye), share model calls where their patch
+    sizes agree, and each result equals the image predicted alone."""
+    from patchwrap.cameras import Fisheye
+
+    calls = []
+
+    def model(images, K):
+        calls.append(images.shape[0])
+        column = torch.arange(images.shape[-1], dtype=images.dtype) / images.shape[-1]
+        return 1.0 + 5.0 * images[:, 0] + 0.1 * column
+
+    fisheye = Fisheye(fx=180.0, fy=180.0, cx=255.5, cy=191.5, width=512, height=384, max_angle=np.deg2rad(95))
+    K_small = np.array([[300.0, 0.0, 319.5], [0.0, 300.0, 239.5], [0.0, 0.0, 1.0]])
+    g = torch.Generator().manual_seed(0)
+    images = [torch.rand((3, 375, 1242), generator=g), torch.rand((3, 480, 640), generator=g),
+              (np.random.default_rng(1).random((384, 512, 3)) * 255).astype(np.uint8)]
+    K_kitti = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
+    cameras = [K_kitti, K_small, fisheye]
+    wrapper = PatchWrapper(model, constraints=InputConstraints(), patch_size=(160, 224), batch_size=64)
+    together = wrapper.predict(images, cameras)
+    shared_calls = list(calls)
+    assert isinstance(together, list) and len(together) == 3
+    total = sum(len(p.layout) for p in together)
+    assert shared_calls == [total] if total <= 64 else len(shared_calls) < 3
+    calls.clear()
+    for image, camera, joint in zip(images, cameras, together):
+        alone = wrapper.predict(image, camera)
+        assert type(alone.depth) is type(joint.depth) and alone.depth_kind == joint.depth_kind
+        np.testing.assert_array_equal(np.asarray(alone.depth), np.asarray(joint.depth))
+        np.testing.assert_array_equal(np.asarray(alone.coverage), np.asarray(joint.coverage))
+    assert [p.depth_kind for p in together] == ["z", "z", "distance"]
+    assert len(calls) == 3  # alone: one call per image
+    with pytest.raises(ValueError, match="a list of 3 cameras"):
+        wrapper.predict(images, cameras[:2])
+    with pytest.raises(ValueError, match="empty list"):
+        wrapper.predict([], cameras)
