@@ -3,6 +3,8 @@ is keyed by what the geometry depends on and bounded, and predict streams batche
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -183,3 +185,24 @@ def test_masked_depth_is_counted_once_per_prediction():
     raising = PatchWrapper(holes, constraints=InputConstraints(), patch_size=(288, 448), focal=721.5377)
     with pytest.raises(ValueError, match="non-finite or non-positive depth"):
         raising.predict(_textured(SIZE), KITTI_K)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_a_cuda_prediction_synchronises_with_the_host_once():
+    def model(images, K):
+        return 1.0 + images[:, 0]
+
+    wrapper = PatchWrapper(model, constraints=InputConstraints(), patch_size=(288, 448), focal=721.5377,
+                           device="cuda", batch_size=1)
+    image = torch.rand((3, *SIZE), device="cuda")
+    wrapper.predict(image, KITTI_K)  # plans and builds the geometry
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            out = wrapper.predict(image, KITTI_K)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    syncs = [w for w in caught if "synchroniz" in str(w.message).lower()]
+    assert len(syncs) == 1, [str(w.message) for w in syncs]
+    assert out.depth.is_cuda and bool(out.valid.any())
