@@ -16,11 +16,12 @@ point ((w - 1) / 2, (h - 1) / 2) (``geometry.patch_intrinsics``) and R = R_patch
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Optional
 
 import numpy as np
 
-__all__ = ["EPS", "footprint_points", "admit_points", "line_admissible", "column_spans", "union_counts", "union_mask"]
+__all__ = ["EPS", "footprint_points", "corner_margins", "admit_points", "line_admissible", "column_spans",
+           "footprint_columns", "spans_at", "union_counts", "union_sizes", "union_mask", "pair_union_mask"]
 
 #: Distance (pixels) to a threshold below which a float decision is left to the rasterising reference.
 EPS = 1e-7
@@ -69,14 +70,46 @@ def footprint_points(K_image: np.ndarray, centers: np.ndarray, points: np.ndarra
     b = (v - ((h - 1) / 2)[..., None]) / focal[..., None]
 
     def comp(i: int) -> np.ndarray:
-        return a * np.asarray(r0[i])[..., None] + b * np.asarray(r1[i])[..., None] + np.asarray(r2[i])[..., None]
+        terms = [c * np.asarray(r[i])[..., None] for c, r in ((a, r0), (b, r1))
+                 if not (isinstance(r[i], float) and r[i] == 0.0)]
+        out = terms[0] if len(terms) == 1 else terms[0] + terms[1]
+        return out + np.asarray(r2[i])[..., None]
 
     q = (comp(0), comp(1), comp(2))
-    X = K[0, 0] * q[0] + K[0, 1] * q[1] + K[0, 2] * q[2]
-    Y = K[1, 0] * q[0] + K[1, 1] * q[1] + K[1, 2] * q[2]
-    Z = K[2, 0] * q[0] + K[2, 1] * q[1] + K[2, 2] * q[2]
+    X, Y, Z = (_dot(K[i], q) for i in range(3))
     with np.errstate(divide="ignore", invalid="ignore"):
         return X / Z, Y / Z, Z
+
+
+def _dot(k: np.ndarray, q: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """k[0] q[0] + k[1] q[1] + k[2] q[2], leaving out terms of a zero k and the product of a unit one (the
+    same floats as the full sum)."""
+    out = None
+    for kj, qj in zip(k, q):
+        if kj == 0.0:
+            continue
+        term = qj if kj == 1.0 else kj * qj
+        out = term if out is None else out + term
+    return np.zeros_like(q[0]) if out is None else out
+
+
+def corner_margins(K_image: np.ndarray, image_size: tuple[int, int], centers: np.ndarray, focal: np.ndarray,
+                   size: np.ndarray, rotation: str) -> np.ndarray:
+    """(...) signed distance (pixels) of warp patches' corners to the admissibility border with padding 0.
+
+    Convention: as ``line_admissible`` with ``method="warp"`` and ``padding`` 0; ``centers`` (..., 2),
+    ``focal`` (...) and ``size`` (..., 2) broadcast together; the smallest over the four corners of the
+    distance inside [-0.5 - tol, W - 0.5 + tol] x [-0.5 - tol, H - 0.5 + tol], -inf where a corner is not
+    in front of the camera. A continuous function of the centre: the patch is admissible where it is >= 0.
+    """
+    H_img, W_img = image_size
+    pts = admit_points(np.atleast_2d(size).reshape(-1, 2), 0.0).reshape(np.shape(size)[:-1] + (4, 2))
+    x, y, z = footprint_points(K_image, centers, pts, focal, size, "warp", rotation)
+    with np.errstate(invalid="ignore"):
+        margin = np.minimum(np.minimum(x + 0.5 + _TOL, W_img - 0.5 + _TOL - x),
+                            np.minimum(y + 0.5 + _TOL, H_img - 0.5 + _TOL - y))
+    margin = np.where(z > _EPS_Z, margin, -np.inf).min(axis=-1)
+    return np.where(np.isnan(margin), -np.inf, margin)
 
 
 def admit_points(size: np.ndarray, padding: float) -> np.ndarray:
@@ -134,20 +167,47 @@ def column_spans(corners: np.ndarray, xs: np.ndarray, ys_step: int, rows: int
     (N, C) int: rows lo..hi are inside for sure, rows cand_lo..cand_hi may be (the others are outside for
     sure); an empty range has lo > hi. The rows of cand_lo..cand_hi outside lo..hi are left to the caller.
     """
-    x = xs[None, :, None]
-    a = corners[:, None, :, :]
-    b = np.roll(corners, -1, axis=1)[:, None, :, :]
-    ax, ay, bx, by = a[..., 0], a[..., 1], b[..., 0], b[..., 1]
-    dxe = bx - ax
+    return spans_at(corners[:, None], xs[None, :], ys_step, rows)
+
+
+def footprint_columns(corners: np.ndarray, step: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """(p, c), each (P,) int: every pair of a footprint p and a grid column c its x range reaches.
+
+    Convention: ``corners`` (N, 4, 2) image pixels; grid columns at x = c * ``step`` for c < ``cols``. A
+    column outside the pairs is more than ``EPS`` beside every corner of p, so ``spans_at`` finds it empty;
+    a footprint with a non-finite corner reaches every column.
+    """
+    xs = corners[..., 0]
+    with np.errstate(invalid="ignore"):
+        c0 = np.ceil((xs.min(axis=1) - 2 * EPS) / step)
+        c1 = np.floor((xs.max(axis=1) + 2 * EPS) / step)
+    bad = ~np.isfinite(xs).all(axis=1)
+    c0 = np.where(bad, 0, np.clip(np.nan_to_num(c0), 0, cols)).astype(np.int64)
+    c1 = np.where(bad, cols - 1, np.clip(np.nan_to_num(c1), -1, cols - 1)).astype(np.int64)
+    count = np.maximum(c1 - c0 + 1, 0)
+    p = np.repeat(np.arange(len(corners)), count)
+    start = np.cumsum(count) - count
+    return p, np.repeat(c0 - start, count) + np.arange(int(count.sum()))
+
+
+def spans_at(corners: np.ndarray, x: np.ndarray, ys_step: int, rows: int, which: Optional[np.ndarray] = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``column_spans`` of footprints ``corners`` (..., 4, 2) at columns ``x`` (...), broadcast together; with
+    ``which`` (...) int, the footprints are ``corners[which]``."""
+    xe = np.asarray(x)[..., None]
+    bc = np.roll(corners, -1, axis=-2)
+    ax, ay = corners[..., 0], corners[..., 1]
+    dxe, dye = bc[..., 0] - ax, bc[..., 1] - ay
+    ymin, ymax = ay.min(axis=-1), ay.max(axis=-1)
+    if which is not None:
+        ax, ay, dxe, dye, ymin, ymax = ax[which], ay[which], dxe[which], dye[which], ymin[which], ymax[which]
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = (x - ax) / dxe
-        yc = ay + t * (by - ay)
-    hit = (t >= 0) & (t <= 1) & (dxe != 0)
+        t = (xe - ax) / dxe
+        yc = ay + t * dye
+    hit = (t >= 0) & (t <= 1)
     lo_y = np.where(hit, yc, np.inf).min(axis=-1)
     hi_y = np.where(hit, yc, -np.inf).max(axis=-1)
-    near_vertex = (np.abs(x - corners[:, None, :, 0]) < EPS).any(axis=-1)
-    ymin = corners[:, :, 1].min(axis=1)[:, None]
-    ymax = corners[:, :, 1].max(axis=1)[:, None]
+    near_vertex = (np.abs(xe - ax) < EPS).any(axis=-1)
     lo_y = np.where(near_vertex, np.minimum(lo_y, ymin), lo_y)
     hi_y = np.where(near_vertex, np.maximum(hi_y, ymax), hi_y)
     s = float(ys_step)
@@ -189,3 +249,27 @@ def union_mask(lo: np.ndarray, hi: np.ndarray, rows: int) -> np.ndarray:
     np.add.at(diff, (cols, hi[keep] + 1), -1)
     return (np.cumsum(diff, axis=1)[:, :rows] > 0).T
 
+
+
+def union_sizes(key: np.ndarray, lo: np.ndarray, hi: np.ndarray, keys: int, rows: int) -> np.ndarray:
+    """(keys,) sizes of the unions of the integer ranges lo..hi (P,) (inclusive, empty when lo > hi) that share
+    a ``key`` (P,) in [0, keys), ranges within [0, rows); by OR-ing them as bit masks."""
+    words = max(1, -(-rows // 64))
+    acc = np.zeros((words, keys), np.uint64)
+    full = np.uint64(0xFFFFFFFFFFFFFFFF)
+    for k in range(words):
+        a = np.clip(lo - 64 * k, 0, 64)
+        n = np.clip(hi - 64 * k + 1, 0, 64) - a
+        keep = n > 0
+        a, n = a[keep].astype(np.uint64), n[keep].astype(np.uint64)
+        np.bitwise_or.at(acc[k], key[keep], (full >> (np.uint64(64) - n)) << a)
+    return np.bitwise_count(acc).sum(axis=0, dtype=np.int64)
+
+
+def pair_union_mask(c: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """(rows, cols) bool: grid rows inside any range lo..hi (P,) of column c (P,)."""
+    diff = np.zeros((cols, rows + 1), np.int32)
+    keep = hi >= lo
+    np.add.at(diff, (c[keep], lo[keep]), 1)
+    np.add.at(diff, (c[keep], hi[keep] + 1), -1)
+    return (np.cumsum(diff, axis=1)[:, :rows] > 0).T

@@ -20,7 +20,15 @@ import numpy as np
 from .camera import Intrinsics
 from .cameras import Camera, as_camera
 from .constraints import InputConstraints
-from .footprints import column_spans, footprint_points, line_admissible, union_counts, union_mask
+from .footprints import (
+    corner_margins,
+    footprint_columns,
+    footprint_points,
+    line_admissible,
+    pair_union_mask,
+    spans_at,
+    union_sizes,
+)
 from .fov import DEFAULT_UNDISTORT_FOV, plan_fov_layout
 from .geometry import (
     DEFAULT_DOWN,
@@ -53,6 +61,8 @@ _MAX_PATCHES_PER_ROW = 256
 _REFINED = 6
 _REFINE_STEPS = 3
 _REFINE_SAMPLES = 33
+#: Steps of the bracketing root search of an interval end (``_refined_ends``).
+_ROOT_ITERATIONS = 8
 
 
 def make_patch(
@@ -315,20 +325,118 @@ def _solve_intervals(K_image, image_size, padding, queries: Sequence[tuple[_Shap
         extent = W_img if along[i] else H_img
         lo_in, lo_out, hi_in, hi_out = _chosen_run(s[i], ok[i], (extent - 1) / 2)
         ends[j] = [[lo_in, lo_out], [hi_in, hi_out]]
-    t = np.linspace(0.0, 1.0, _REFINE_SAMPLES)
     sub = [shapes[i] for i in live]
+    final = np.empty((len(live), 2))
+    scan = np.ones(len(live), dtype=bool)
+    if padding <= 0:
+        fast = np.array([sh.method == "warp" for sh in sub])
+        if fast.any():
+            j = np.flatnonzero(fast)
+            got, failed = _refined_ends(K_image, image_size, [sub[k] for k in j], along[live][j], at[live][j], ends[j])
+            final[j] = got
+            scan[j] = failed
+    if scan.any():
+        j = np.flatnonzero(scan)
+        final[j] = _scanned_ends(K_image, image_size, [sub[k] for k in j], along[live][j], at[live][j], ends[j],
+                                 padding)
+    for j, i in enumerate(live):
+        out[i] = (float(final[j, 0]), float(final[j, 1]))
+    return out
+
+
+def _scanned_ends(K_image, image_size, shapes: Sequence[_Shape], along: np.ndarray, at: np.ndarray, ends: np.ndarray,
+                  padding: float) -> np.ndarray:
+    """The refined interval ends (L, 2) of L lines from their (last admissible, first inadmissible) scan samples
+    ``ends`` (L, 2, 2): ``_REFINE_STEPS`` scans of ``_REFINE_SAMPLES`` each (``_solve_interval``)."""
+    t = np.linspace(0.0, 1.0, _REFINE_SAMPLES)
     for _ in range(_REFINE_STEPS):
         pts = ends[:, :, :1] + t * (ends[:, :, 1:] - ends[:, :, :1])
-        ok_r = _lines_admissible(K_image, image_size, sub, _line_centers(along[live], at[live], pts.reshape(len(live), -1)),
-                                 padding).reshape(len(live), 2, -1)
+        ok_r = _lines_admissible(K_image, image_size, shapes, _line_centers(along, at, pts.reshape(len(shapes), -1)),
+                                 padding).reshape(len(shapes), 2, -1)
         bad = ~ok_r
         last = np.where(bad.any(axis=2), np.argmax(bad, axis=2) - 1, _REFINE_SAMPLES - 1)
         nxt = np.minimum(last + 1, _REFINE_SAMPLES - 1)
         ends = np.stack([np.take_along_axis(pts, (last % _REFINE_SAMPLES)[..., None], 2)[..., 0],
                          np.take_along_axis(pts, nxt[..., None], 2)[..., 0]], 2)
-    for j, i in enumerate(live):
-        out[i] = (float(ends[j, 0, 0]), float(ends[j, 1, 0]))
-    return out
+    return ends[:, :, 0]
+
+
+def _refined_ends(K_image, image_size, shapes: Sequence[_Shape], along: np.ndarray, at: np.ndarray, ends: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``_scanned_ends`` of warp patches with padding 0, without the scans: (ends (L, 2), failed (L,) bool).
+
+    Each end's border c between its two samples is found by a bracketing root search on the corner margin
+    (``footprints.corner_margins``); the scans' samples are the same floats as ``_scanned_ends``', and each
+    scan's last admissible sample is the last one before c, checked with ``_lines_admissible`` on it and on
+    its neighbour. A line where c is not bracketed or a check disagrees is ``failed``: its ends are the scans'.
+    """
+    L_ = len(shapes)
+    a = ends[:, :, 0].ravel()
+    b = ends[:, :, 1].ravel()
+    idx = np.repeat(np.arange(L_), 2)
+    focal = np.array([sh.focal for sh in shapes], np.float64)[idx]
+    size = np.array([sh.size for sh in shapes], np.float64)[idx]
+    rotation = np.array([sh.rotation for sh in shapes])[idx]
+    al, at2 = along[idx], at[idx]
+    groups = [(rot, np.flatnonzero(rotation == rot)) for rot in np.unique(rotation)]
+
+    def margin(v: np.ndarray, sel: np.ndarray) -> np.ndarray:
+        centers = np.stack([np.where(al[sel], v, at2[sel]), np.where(al[sel], at2[sel], v)], 1)
+        if len(groups) == 1:
+            return corner_margins(K_image, image_size, centers, focal[sel], size[sel], str(groups[0][0]))
+        out = np.empty(len(v))
+        for rot, _ in groups:
+            r = rotation[sel] == rot
+            out[r] = corner_margins(K_image, image_size, centers[r], focal[sel][r], size[sel][r], str(rot))
+        return out
+
+    moving = a != b
+    failed = np.zeros(len(a), dtype=bool)
+    c = a.copy()
+    if moving.any():
+        sel = np.flatnonzero(moving)
+        both = margin(np.concatenate([a[sel], b[sel]]), np.concatenate([sel, sel]))
+        lo, hi, m_lo, m_hi = a[sel].copy(), b[sel].copy(), both[:len(sel)], both[len(sel):]
+        failed[sel] = ~((m_lo >= 0) & (m_hi < 0))
+        x0, f0, x1, f1 = lo.copy(), m_lo.copy(), hi.copy(), m_hi.copy()
+        tol = 1e-9 * np.abs(hi - lo)
+        done = failed[sel].copy()
+        for _ in range(_ROOT_ITERATIONS):
+            act = np.flatnonzero(~done)
+            if not len(act):
+                break
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                x = x1[act] - f1[act] * (x1[act] - x0[act]) / (f1[act] - f0[act])
+            l_, h_ = lo[act], hi[act]
+            x = np.where(np.isfinite(x) & ((x - l_) * (h_ - x) > 0), x, (l_ + h_) / 2)
+            fx = margin(x, sel[act])
+            inside = fx >= 0
+            lo[act], hi[act] = np.where(inside, x, l_), np.where(inside, h_, x)
+            m_lo[act], m_hi[act] = np.where(inside, fx, m_lo[act]), np.where(inside, m_hi[act], fx)
+            step = np.abs(x - x1[act])
+            x0[act], f0[act], x1[act], f1[act] = x1[act], f1[act], x, fx
+            done[act] = (step <= tol[act]) | (np.abs(hi[act] - lo[act]) <= tol[act])
+        c[sel] = np.where(done, x1, (lo + hi) / 2)
+    t = np.linspace(0.0, 1.0, _REFINE_SAMPLES)
+    cur_in, cur_out = a.copy(), b.copy()
+    checks, expect = [], []
+    for _ in range(_REFINE_STEPS):
+        pts = cur_in[:, None] + t * (cur_out - cur_in)[:, None]
+        move = cur_in != cur_out
+        before = (pts - c[:, None]) * (cur_out - cur_in)[:, None] < 0
+        k = np.where(move, before.sum(axis=1) - 1, _REFINE_SAMPLES - 1)
+        failed |= k < 0
+        k = np.maximum(k, 0)
+        nxt = np.minimum(k + 1, _REFINE_SAMPLES - 1)
+        rows_ = np.arange(len(a))
+        cur_in, cur_out = pts[rows_, k], pts[rows_, nxt]
+        checks += [cur_in, cur_out]
+        expect += [np.ones(len(a), bool), ~move | (k == _REFINE_SAMPLES - 1)]
+    chk = np.stack(checks, 1).reshape(L_, 2 * len(checks))
+    want = np.stack(expect, 1).reshape(L_, 2 * len(expect))
+    got = _lines_admissible(K_image, image_size, shapes, _line_centers(along, at, chk), 0.0)
+    bad = failed.reshape(L_, 2).any(axis=1) | (got != want).any(axis=1)
+    return cur_in.reshape(L_, 2), bad
 
 
 def _last_true_prefix(ok: np.ndarray) -> int:
@@ -386,10 +494,31 @@ def _row_centers_many(K_image, items: Sequence[tuple[_Shape, tuple[float, float]
         first = last + 1
     for i in todo:
         counts[i] = _MAX_PATCHES_PER_ROW
-    out = []
-    for (_, (lo, hi), y), c in zip(items, counts):
-        xs = np.array([(lo + hi) / 2]) if c == 1 else np.linspace(lo, hi, c)
-        out.append(np.stack([xs, np.full(len(xs), y)], 1))
+    if not items:
+        return []
+    cnt = np.array(counts)
+    lo = np.array([iv[0] for _, iv, _ in items])
+    hi = np.array([iv[1] for _, iv, _ in items])
+    ys = np.repeat(np.array([y for _, _, y in items], np.float64), cnt)
+    xs = _linspaces(lo, hi, cnt)
+    one = np.repeat(cnt == 1, cnt)
+    xs[one] = ((lo + hi) / 2)[cnt == 1]
+    centers = np.stack([xs, ys], 1)
+    return np.split(centers, np.cumsum(cnt)[:-1])
+
+
+def _linspaces(lo: np.ndarray, hi: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``np.linspace(lo[i], hi[i], n[i])`` for every i, concatenated: the same floats (n >= 1)."""
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    div = np.maximum(n - 1, 1).astype(np.float64)
+    delta = hi - lo
+    step = delta / div
+    kf = k.astype(np.float64)
+    zero = np.repeat(step == 0, n)
+    out = np.where(zero, kf / np.repeat(div, n) * np.repeat(delta, n), kf * np.repeat(step, n))
+    out = out + np.repeat(lo, n)
+    last = np.cumsum(n) - 1
+    out[last[n > 1]] = hi[n > 1]
     return out
 
 
@@ -412,14 +541,22 @@ def _first_overlapping(K_image, items: Sequence[tuple[_Shape, tuple[float, float
         centers = np.stack([xs, np.broadcast_to(ys[:, None], xs.shape)], -1)
         size = np.array([items[i][0].size for i in idx], np.float64)
         focal = np.array([items[i][0].focal for i in idx], np.float64)
-        corners = np.stack([patch_corners(items[i][0].size) for i in idx])[:, None]
+        h, w = size[:, 0], size[:, 1]
+        corners = np.stack([np.stack([-0.5 + 0 * w, w - 0.5, w - 0.5, -0.5 + 0 * w], 1),
+                            np.stack([-0.5 + 0 * h, -0.5 + 0 * h, h - 0.5, h - 0.5], 1)], -1)[:, None]
         x, y, _ = footprint_points(K_image, centers, corners, focal[:, None], size[:, None], method, rotation)
         left, right = _crossings(x, y, ys[:, None, None])
         gap = right[:, pair] - left[:, pair + 1]
         low = np.minimum.reduceat(gap, seg[:-1] - np.arange(len(ns)), axis=1)
         sure, unsure = low > 1e-6, (low >= -1e-6) & (low <= 1e-6)
-        for j, i in enumerate(idx):
-            for k in np.flatnonzero(sure[j] | unsure[j]):
+        cand = sure | unsure
+        kfirst = np.argmax(cand, axis=1)
+        direct = cand.any(axis=1) & sure[np.arange(len(idx)), kfirst]
+        for j in np.flatnonzero(direct):
+            found[idx[j]] = int(kfirst[j])
+        for j in np.flatnonzero(cand.any(axis=1) & ~direct):
+            i = idx[j]
+            for k in np.flatnonzero(cand[j]):
                 if sure[j, k]:
                     found[i] = int(k)
                     break
@@ -477,50 +614,71 @@ def _principal_column(K_image, image_size) -> float:
 
 
 def _spans(image_size: tuple[int, int], step: int, corners: np.ndarray, homographies, sizes: np.ndarray
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """Rows lo..hi (N, C) of the ``step`` grid inside each of N footprints (corners (N, 4, 2), patch sizes
-    (N, 2)), exactly as ``_inside_patch`` decides them; ``homographies(p)`` gives the image-to-patch H (k, 3, 3)
-    of patches p (k,), asked only for the grid points the closed form leaves undecided."""
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows lo..hi of the ``step`` grid inside each of N footprints (corners (N, 4, 2), patch sizes (N, 2)), per
+    (footprint p, column c) pair of ``footprints.footprint_columns`` (the other columns are empty): (p, c, lo,
+    hi), each (P,), exactly as ``_inside_patch`` decides them; ``homographies(p)`` gives the image-to-patch H
+    (k, 3, 3) of patches p (k,), asked only for the grid points the closed form leaves undecided."""
     H_img, W_img = image_size
     xs = np.arange(0, W_img, step, dtype=np.float64)
     rows = len(range(0, H_img, step))
-    lo, hi, c_lo, c_hi = column_spans(corners, xs, step, rows)
+    p, c = footprint_columns(corners, step, len(xs))
+    lo, hi, c_lo, c_hi = spans_at(corners, xs[c], step, rows, p)
     empty_sure = hi < lo
     n_lo = np.clip(np.minimum(lo, c_hi + 1) - c_lo, 0, None)
     n_hi = np.where(empty_sure, 0, np.clip(c_hi - np.maximum(hi, c_lo - 1), 0, None))
     if not (n_lo.any() or n_hi.any()):
-        return lo, hi
-    p_idx, c_idx, r_idx = [], [], []
+        return p, c, lo, hi
+    q_idx, r_idx = [], []
     for start, count in ((c_lo, n_lo), (np.where(empty_sure, 0, hi + 1), n_hi)):
-        p, c = np.nonzero(count)
-        reps = count[p, c]
+        q = np.flatnonzero(count)
+        reps = count[q]
         offs = np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps)
-        p_idx.append(np.repeat(p, reps))
-        c_idx.append(np.repeat(c, reps))
-        r_idx.append(np.repeat(start[p, c], reps) + offs)
-    p, c, r = (np.concatenate(v) for v in (p_idx, c_idx, r_idx))
-    pts = np.stack([xs[c], r * float(step), np.ones(len(r))], 1)
+        q_idx.append(np.repeat(q, reps))
+        r_idx.append(np.repeat(start[q], reps) + offs)
+    q, r = np.concatenate(q_idx), np.concatenate(r_idx)
+    fp = p[q]
+    pts = np.stack([xs[c[q]], r * float(step), np.ones(len(r))], 1)
     inside = np.zeros(len(r), dtype=bool)
-    for k in np.unique(p):
-        sel = p == k
+    order = np.argsort(fp, kind="stable")
+    bounds = np.flatnonzero(np.diff(fp[order])) + 1
+    for sel in np.split(order, bounds):
+        k = int(fp[sel[0]])
         inside[sel] = _inside_patch(pts[sel] @ homographies(np.array([k]))[0].T, (int(sizes[k, 0]), int(sizes[k, 1])))
     lo, hi = lo.copy(), hi.copy()
-    flat = p * lo.shape[1] + c
-    np.minimum.at(lo.reshape(-1), flat, np.where(inside, r, rows))
-    np.maximum.at(hi.reshape(-1), flat, np.where(inside, r, -1))
-    return np.where(hi >= lo, lo, rows), hi
+    np.minimum.at(lo, q, np.where(inside, r, rows))
+    np.maximum.at(hi, q, np.where(inside, r, -1))
+    return p, c, np.where(hi >= lo, lo, rows), hi
+
+
+def _spans_reference(image_size: tuple[int, int], step: int, Hs: np.ndarray, sizes: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The reference of ``_spans``: rows lo..hi (N, C) of the rasterised ``_inside_patch`` map of each patch."""
+    H_img, W_img = image_size
+    rows, cols = len(range(0, H_img, step)), len(range(0, W_img, step))
+    grid = _grid(image_size, step)
+    lo = np.full((len(Hs), cols), rows, np.int64)
+    hi = np.full((len(Hs), cols), -1, np.int64)
+    r = np.arange(rows)[:, None]
+    for k, Hm in enumerate(Hs):
+        seen = _inside_patch(grid @ Hm.T, (int(sizes[k, 0]), int(sizes[k, 1]))).reshape(rows, cols)
+        lo[k] = np.where(seen, r, rows).min(axis=0)
+        hi[k] = np.where(seen, r, -1).max(axis=0)
+    return lo, hi
 
 
 def _layouts_spans(K_image, image_size, step: int, layouts: Sequence[tuple[_Shape, np.ndarray]]
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``_spans`` of the footprints of many planned layouts (``_seen``'s homographies): lo, hi (N, C) over all
-    their patches and the layout of each patch (N,)."""
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``_spans`` of the footprints of many planned layouts (``_seen``'s homographies): (layout, column, lo, hi)
+    per pair of a patch and a column it reaches."""
     owner = np.concatenate([np.full(len(cs), k) for k, (_, cs) in enumerate(layouts)])
     local = np.concatenate([np.arange(len(cs)) for _, cs in layouts])
     centers = np.concatenate([cs for _, cs in layouts])
     size = np.concatenate([np.tile(np.asarray(sh.size, np.float64), (len(cs), 1)) for sh, cs in layouts])
     focal = np.concatenate([np.full(len(cs), sh.focal) for sh, cs in layouts])
-    pts = np.stack([patch_corners(sh.size) for sh, cs in layouts for _ in range(len(cs))])
+    h, w = size[:, 0], size[:, 1]
+    pts = np.stack([np.stack([-0.5 + 0 * w, w - 0.5, w - 0.5, -0.5 + 0 * w], 1),
+                    np.stack([-0.5 + 0 * h, -0.5 + 0 * h, h - 0.5, h - 0.5], 1)], -1)
     corners = np.empty(pts.shape)
     groups: dict[tuple, list[int]] = {}
     for k, (sh, _) in enumerate(layouts):
@@ -540,24 +698,18 @@ def _layouts_spans(K_image, image_size, step: int, layouts: Sequence[tuple[_Shap
             out.append(inverses[k][local[g]])
         return np.stack(out)
 
-    lo, hi = _spans(image_size, step, corners, homographies, size)
-    return lo, hi, owner
+    p, c, lo, hi = _spans(image_size, step, corners, homographies, size)
+    return owner[p], c, lo, hi
 
 
 def _coverages(K_image, image_size, step: int, layouts: Sequence[tuple[_Shape, np.ndarray]]) -> list[float]:
     """``_coverage`` of many layouts on the ``step`` grid, counted per column (``footprints``), not rasterised."""
     if not layouts:
         return []
-    lo, hi, owner = _layouts_spans(K_image, image_size, step, layouts)
-    rows = len(range(0, image_size[0], step))
-    total = rows * lo.shape[1]
-    width = int(np.bincount(owner).max())
-    slot = np.concatenate([np.arange(len(cs)) for _, cs in layouts])
-    lo_p = np.full((width, len(layouts), lo.shape[1]), rows, np.int64)
-    hi_p = np.full((width, len(layouts), lo.shape[1]), -1, np.int64)
-    lo_p[slot, owner], hi_p[slot, owner] = lo, hi
-    counts = union_counts(lo_p, hi_p).sum(axis=1)
-    return [float(v / total) for v in counts]
+    owner, c, lo, hi = _layouts_spans(K_image, image_size, step, layouts)
+    rows, cols = len(range(0, image_size[0], step)), len(range(0, image_size[1], step))
+    counts = union_sizes(owner * cols + c, lo, hi, len(layouts) * cols, rows).reshape(len(layouts), cols).sum(axis=1)
+    return [float(v / (rows * cols)) for v in counts]
 
 
 def _coverage_fast(K_image, image_size, step: int, shape: _Shape, centers: np.ndarray) -> float:
@@ -567,8 +719,8 @@ def _coverage_fast(K_image, image_size, step: int, shape: _Shape, centers: np.nd
 
 def _seen_fast(K_image, image_size, step: int, shape: _Shape, centers: np.ndarray) -> np.ndarray:
     """``_seen`` on the ``step`` grid as a (rows, cols) map, from the per-column spans."""
-    lo, hi, _ = _layouts_spans(K_image, image_size, step, [(shape, centers)])
-    return union_mask(lo, hi, len(range(0, image_size[0], step)))
+    _, c, lo, hi = _layouts_spans(K_image, image_size, step, [(shape, centers)])
+    return pair_union_mask(c, lo, hi, len(range(0, image_size[0], step)), len(range(0, image_size[1], step)))
 
 
 def layout_coverage(layout: PatchLayout, step: int = 1) -> float:
@@ -580,9 +732,9 @@ def layout_coverage(layout: PatchLayout, step: int = 1) -> float:
         c = np.concatenate([patch_corners(p.size), np.ones((4, 1))], 1)
         q = c @ np.linalg.inv(Hm).T
         corners.append(q[:, :2] / q[:, 2:3])
-    lo, hi = _spans(layout.image_size, step, np.stack(corners), lambda p: Hs[p], size)
-    total = len(range(0, layout.image_size[0], step)) * len(range(0, layout.image_size[1], step))
-    return float(union_counts(lo, hi).sum() / total)
+    _, col, lo, hi = _spans(layout.image_size, step, np.stack(corners), lambda p: Hs[p], size)
+    rows, cols = len(range(0, layout.image_size[0], step)), len(range(0, layout.image_size[1], step))
+    return float(union_sizes(col, lo, hi, cols, rows).sum() / (rows * cols))
 
 
 def _grid(image_size: tuple[int, int], step: int) -> np.ndarray:
@@ -606,9 +758,9 @@ def _coverage(K_image, shape: _Shape, centers: np.ndarray, grid: np.ndarray) -> 
 def enclosed_holes(seen: np.ndarray) -> int:
     """Pixels of a (H, W) coverage map that no patch sees yet are enclosed by seen pixels."""
     n, labels = cv2.connectedComponents((~seen).astype(np.uint8), connectivity=4)
-    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-    inner = np.isin(labels, border, invert=True) & ~seen
-    return int(inner.sum())
+    on_border = np.zeros(n, dtype=bool)
+    on_border[np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])] = True
+    return int((~on_border[labels] & ~seen).sum())
 
 
 def _round_to(v: float, stride: int) -> int:

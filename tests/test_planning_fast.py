@@ -7,7 +7,7 @@ import pytest
 
 from patchwrap import coverage_mask, plan_layout
 from patchwrap import layout as L
-from patchwrap.footprints import column_spans, footprint_points
+from patchwrap.footprints import column_spans, footprint_points, pair_union_mask, union_counts, union_mask, union_sizes
 from patchwrap.geometry import patch_corners
 
 KITTI_SIZE = (375, 1242)
@@ -131,3 +131,70 @@ def test_plan_coverage_is_the_rasterised_coverage(rows):
     layout = plan_layout(KITTI_SIZE, KITTI_K, rows=rows)
     assert layout.coverage == float(coverage_mask(layout).mean())
     assert L.layout_coverage(layout, 3) == float(coverage_mask(layout, 3).mean())
+
+
+def test_root_searched_interval_ends_equal_the_refinement_scans():
+    """Ends found by the root search (where it does not fall back) are bitwise the three scans' ends."""
+    rng = np.random.default_rng(6)
+    checked = 0
+    for _ in range(6):
+        size, K = random_camera(rng)
+        shapes = [random_shape(rng, size, K, rotation=rot) for rot in ("upright", "paper") for _ in range(3)]
+        along = np.array([k % 2 == 0 for k in range(len(shapes))])
+        at = np.array([float(rng.uniform(0.3, 0.7) * (size[0] if a else size[1])) for a in along])
+        extent = np.where(along, size[1], size[0])
+        s = np.array([np.linspace(-0.5, e - 0.5, L._ROW_SAMPLES) for e in extent])
+        ok = L._lines_admissible(K, size, shapes, L._line_centers(along, at, s), 0.0)
+        keep = [i for i in range(len(shapes)) if ok[i].any() and not ok[i].all()]
+        if not keep:
+            continue
+        ends = []
+        for i in keep:
+            lo_in, lo_out, hi_in, hi_out = L._chosen_run(s[i], ok[i], (extent[i] - 1) / 2)
+            ends.append([[lo_in, lo_out], [hi_in, hi_out]])
+        sub = [shapes[i] for i in keep]
+        got, failed = L._refined_ends(K, size, sub, along[keep], at[keep], np.array(ends))
+        ref = L._scanned_ends(K, size, sub, along[keep], at[keep], np.array(ends), 0.0)
+        assert np.array_equal(got[~failed], ref[~failed])
+        checked += int((~failed).sum())
+    assert checked > 0
+
+
+@pytest.mark.parametrize("step", [1, 3, 7])
+def test_column_pair_spans_equal_the_rasterised_spans(step):
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        size, K = random_camera(rng)
+        shape = random_shape(rng, size, K)
+        centers = np.stack([rng.uniform(0.2, 0.8, 4) * size[1], rng.uniform(0.3, 0.7, 4) * size[0]], 1)
+        M = L._patch_to_image(K, centers, shape)
+        xy, _ = L._map(M, np.concatenate([patch_corners(shape.size), np.ones((4, 1))], 1))
+        Hs = np.linalg.inv(M)
+        sizes = np.tile(np.asarray(shape.size, float), (4, 1))
+        p, c, lo, hi = L._spans(size, step, xy, Hs.__getitem__, sizes)
+        ref_lo, ref_hi = L._spans_reference(size, step, Hs, sizes)
+        dense_lo, dense_hi = np.full_like(ref_lo, len(range(0, size[0], step))), np.full_like(ref_hi, -1)
+        dense_lo[p, c], dense_hi[p, c] = lo, hi
+        assert np.array_equal(dense_hi, ref_hi)
+        assert np.array_equal(np.where(dense_hi >= dense_lo, dense_lo, 0), np.where(ref_hi >= ref_lo, ref_lo, 0))
+
+
+def test_bit_mask_unions_equal_the_sorted_unions():
+    rng = np.random.default_rng(8)
+    for rows in (5, 64, 65, 200):
+        lo = rng.integers(-1, rows, (6, 30))
+        hi = np.minimum(lo + rng.integers(-3, rows // 2 + 2, (6, 30)), rows - 1)
+        lo = np.maximum(lo, 0)
+        key = np.broadcast_to(np.arange(30), (6, 30)).ravel()
+        assert np.array_equal(union_sizes(key, lo.ravel(), hi.ravel(), 30, rows), union_counts(lo, hi))
+        c = key
+        assert np.array_equal(pair_union_mask(c, lo.ravel(), hi.ravel(), rows, 30), union_mask(lo, hi, rows))
+
+
+def test_grouped_linspaces_equal_numpy():
+    rng = np.random.default_rng(9)
+    lo, hi = rng.uniform(-10, 500, 40), rng.uniform(-10, 1500, 40)
+    hi[:3] = lo[:3]
+    n = rng.integers(2, 20, 40)
+    got = L._linspaces(lo, hi, n)
+    assert np.array_equal(got, np.concatenate([np.linspace(a, b, k) for a, b, k in zip(lo, hi, n)]))
