@@ -9,6 +9,7 @@ distance along rhat (DESIGN.md "Any camera"). Weights are taken relative to the 
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal, Optional, Union
@@ -51,13 +52,14 @@ class DepthAccumulator:
     def __init__(self, geometry: MergeGeometry) -> None:
         self.geometry = geometry
         dtype, device = geometry.dtype, geometry.coverage.device
-        # the weight sum starts at the smallest normal float: a pixel no patch reached divides 0 by it, not 0 by 0
-        maps = torch.zeros((3, *geometry.image_size), dtype=dtype, device=device)
-        self._weight, self._mean, self._m2 = maps[0].fill_(torch.finfo(dtype).tiny), maps[1], maps[2]
-        self._missing: Optional[torch.Tensor] = None
-        # scratch for the per-patch temporaries: allocating them per patch costs more than the arithmetic
         largest = max((f.weight.numel() for f in geometry.footprints if f is not None), default=0)
-        self._scratch = torch.empty((3, largest), dtype=dtype, device=device)
+        self._workspace = _Workspace.take(geometry.image_size, largest, dtype, device)
+        # the weight sum starts at the smallest normal float: a pixel no patch reached divides 0 by it, not 0 by 0
+        self._weight = self._workspace.maps[0].fill_(torch.finfo(dtype).tiny)
+        self._m2 = self._workspace.maps[1].zero_()
+        self._mean = torch.zeros(geometry.image_size, dtype=dtype, device=device)
+        self._missing: Optional[torch.Tensor] = None
+        self._scratch = self._workspace.scratch
 
     def add(self, i: int, depth: torch.Tensor, confidence: Optional[torch.Tensor] = None, *,
             complete: bool = False) -> None:
@@ -73,7 +75,8 @@ class DepthAccumulator:
             c = None if confidence is None else confidence[fp.patch_box]
         else:
             flat = fp.index.view(-1)
-            zp = depth.reshape(-1).index_select(0, flat).view(fp.index.shape)
+            zp = torch.index_select(depth.reshape(-1), 0, flat, out=self._scratch[3, : flat.numel()])
+            zp = zp.view(fp.index.shape)
             c = None if confidence is None else confidence.reshape(-1).index_select(0, flat).view(fp.index.shape)
         wv = fp.weight
         if not complete or c is not None:
@@ -84,7 +87,7 @@ class DepthAccumulator:
                 self._missing = torch.zeros_like(self._weight)
             self._missing[box].add_(torch.sign(fp.weight).sub_(torch.sign(wv)))
         shape = fp.weight.shape
-        delta, ratio, after = (buf[: fp.weight.numel()].view(shape) for buf in self._scratch)
+        delta, ratio, after = (buf[: fp.weight.numel()].view(shape) for buf in self._scratch[:3])
         z = zp if fp.factor is None else torch.mul(zp, fp.factor, out=after)
         total = self._weight[box]
         total.add_(wv)
@@ -105,7 +108,45 @@ class DepthAccumulator:
         tiny = torch.finfo(self._weight.dtype).tiny
         root_tiny = torch.full((1,), tiny, dtype=self._weight.dtype, device=self._weight.device).sqrt_()
         spread = (self._m2 / self._weight).clamp_min_(tiny).sqrt_().sub_(root_tiny)
+        self._workspace.give_back()
         return MergedDepth(self._mean.float(), valid, coverage, spread.float())
+
+
+class _Workspace:
+    """The merge's maps that never leave it (the weight sum and M2, (2, H, W)) and its per-patch scratch, kept for
+    the next merge of that size on the CPU: fresh pages of a large allocation cost more than the merge's arithmetic
+    (page faults; at 4320 x 7680 about 0.3 s a call). At most ``KEEP_BYTES`` are kept idle; other devices have their
+    own caching allocators and always allocate."""
+
+    KEEP_BYTES = 1 << 30
+    _idle: list[_Workspace] = []
+    _lock = threading.Lock()
+
+    def __init__(self, maps: torch.Tensor, scratch: torch.Tensor) -> None:
+        self.maps, self.scratch = maps, scratch
+
+    @property
+    def nbytes(self) -> int:
+        return (self.maps.numel() + self.scratch.numel()) * self.maps.element_size()
+
+    @classmethod
+    def take(cls, size: tuple[int, int], scratch: int, dtype: torch.dtype, device: torch.device) -> _Workspace:
+        if device.type == "cpu":
+            with cls._lock:
+                for k, ws in enumerate(cls._idle):
+                    if (tuple(ws.maps.shape[1:]) == tuple(size) and ws.maps.dtype == dtype
+                            and ws.scratch.shape[1] >= scratch):
+                        return cls._idle.pop(k)
+        return cls(torch.empty((2, *size), dtype=dtype, device=device),
+                   torch.empty((4, scratch), dtype=dtype, device=device))
+
+    def give_back(self) -> None:
+        if self.maps.device.type != "cpu":
+            return
+        with self._lock:
+            self._idle.append(self)
+            while sum(ws.nbytes for ws in self._idle) > self.KEEP_BYTES:
+                self._idle.pop(0)
 
 
 def complete_patches(depths: torch.Tensor, positive: Optional[torch.Tensor] = None) -> list[bool]:

@@ -464,6 +464,10 @@ class PatchWrapper:
         if depth_kind is not None and depth_kind not in ("z", "distance"):
             raise ValueError(f"depth_kind must be 'z', 'distance' or None, got {depth_kind!r}")
         if isinstance(image, (list, tuple)):
+            if not all(isinstance(im, (np.ndarray, torch.Tensor)) for im in image):
+                kinds = sorted({type(im).__name__ for im in image})
+                raise TypeError("image must be a numpy array (H, W, 3), a torch tensor (3, H, W) / (B, 3, H, W), or a "
+                                f"list of single images; got a list of {', '.join(kinds) or 'nothing'}")
             return self._predict_list(image, camera, depth_kind)
         on_device = isinstance(image, torch.Tensor) and image.device.type != "cpu"
         batch, was_numpy, batched = check_image(image, "image", check_range=not on_device)
