@@ -289,7 +289,7 @@ def _build_merge(layout: PatchLayout, device: torch.device, dtype: torch.dtype, 
     factor_img, seen = depth_kind_factor(layout, kind, device)
     crop = layout.patches[0].is_crop
     parts = []
-    m = torch.full((H_img, W_img), -math.inf, dtype=torch.float64, device=device)
+    m = torch.full((H_img, W_img), -math.inf, dtype=dtype, device=device)
     for p, (box, u, v, inv, front) in zip(layout.patches, patch_coordinates(layout, device)):
         if box is None:
             parts.append(None)
@@ -297,7 +297,7 @@ def _build_merge(layout: PatchLayout, device: torch.device, dtype: torch.dtype, 
         ok = front & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
         if seen is not None:
             ok &= seen[box]
-        lw = log_weight(weight, u, v, h, w).to(dtype).double()
+        lw = log_weight(weight, u, v, h, w).to(dtype)
         ok &= torch.isfinite(lw)
         tight = _tight(ok)
         if tight is None:
@@ -311,7 +311,7 @@ def _build_merge(layout: PatchLayout, device: torch.device, dtype: torch.dtype, 
         if factor_img is not None:
             factor = factor_img[box] if factor is None else factor * factor_img[box]
         if factor is not None:
-            factor = torch.where(ok, factor, torch.zeros_like(factor))
+            factor = torch.where(ok, factor, torch.zeros_like(factor)).to(dtype)
         if crop:
             x0, y0 = p.crop_offset
             index, patch_box = None, (slice(box[0].start - y0, box[0].stop - y0),
@@ -327,10 +327,10 @@ def _build_merge(layout: PatchLayout, device: torch.device, dtype: torch.dtype, 
             footprints.append(None)
             continue
         box, ok, lw, index, patch_box, factor = part
-        rel = (lw - m[box]).clamp_min(LOG_WEIGHT_FLOOR)
+        rel = (lw.double() - m[box].double()).clamp_min(LOG_WEIGHT_FLOOR)
         wgt = torch.where(ok, torch.exp(rel), torch.zeros_like(rel)).to(dtype)
         count[box] += ok.to(torch.int32)
-        footprints.append(PatchFootprint(box, wgt, index, patch_box, None if factor is None else factor.to(dtype)))
+        footprints.append(PatchFootprint(box, wgt, index, patch_box, factor))
     return MergeGeometry(layout.image_size, layout.patch_size, kind, dtype, tuple(footprints), count, count > 0)
 
 
