@@ -282,11 +282,13 @@ def grid_case(size: tuple[int, int], quick: bool) -> Case:
 
 
 def clear_planner_memo() -> None:
-    from patchwrap import layout
+    """Forget what a first call would not know: the planner's interval memo and the per-layout geometry."""
+    from patchwrap import layout, layout_geometry
 
     memo = getattr(layout, "_INTERVALS", None)
     if memo is not None and hasattr(memo, "clear"):
         memo.clear()
+    layout_geometry.GEOMETRY_CACHE.clear()
 
 
 def batch_for(patch: tuple[int, int]) -> int:
