@@ -32,7 +32,7 @@ from .patch_camera import PatchCamera, PatchLayout
 from .ray_maps import patch_boxes, patch_source_points, source_rays
 
 __all__ = ["SamplingGeometry", "MergeGeometry", "PatchFootprint", "sampling_geometry", "merge_geometry",
-           "layout_cache_key", "footprint_box", "GEOMETRY_CACHE", "LOG_WEIGHT_FLOOR"]
+           "layout_cache_key", "footprint_box", "dominant_patch", "GEOMETRY_CACHE", "LOG_WEIGHT_FLOOR"]
 
 #: Weights below exp(LOG_WEIGHT_FLOOR) of the strongest patch at a pixel are raised to it: far below float32's
 #: resolution of the sum when that patch predicts the pixel, and still a proper (uniform) weight when it does not.
@@ -343,3 +343,16 @@ def merge_geometry(layout: PatchLayout, device=None, dtype: torch.dtype = torch.
     kind = depth_kind or layout.depth_kind
     return _cached(layout, ("merge", str(device), dtype, weight, kind),
                    lambda: _build_merge(layout, device, dtype, weight, kind), cache)
+
+
+def dominant_patch(layout: PatchLayout, device=None, *, weight: Union[str, Callable] = "gaussian") -> torch.Tensor:
+    """(H, W) int64: per source pixel the patch whose merge weight is the largest there (the first such, in layout
+    order), -1 where no patch sees the pixel. Its changes are the seams of a merge."""
+    geometry = merge_geometry(layout, device, weight=weight)
+    dominant = torch.full(layout.image_size, -1, dtype=torch.int64, device=geometry.coverage.device)
+    for i, fp in enumerate(geometry.footprints):
+        if fp is None:
+            continue
+        view = dominant[fp.box]
+        view[(fp.weight == 1) & (view < 0)] = i
+    return dominant

@@ -206,3 +206,17 @@ def test_a_cuda_prediction_synchronises_with_the_host_once():
     syncs = [w for w in caught if "synchroniz" in str(w.message).lower()]
     assert len(syncs) == 1, [str(w.message) for w in syncs]
     assert out.depth.is_cuda and bool(out.valid.any())
+
+
+def test_the_dominant_patch_is_the_nearest_centre_of_a_crop_row():
+    from patchwrap.layout_geometry import dominant_patch
+
+    layout = _plan_layout(SIZE, KITTI_K, constraints=InputConstraints(), method="crop", patch_size=(375, 448),
+                          num_patches=4)
+    dominant = dominant_patch(layout)
+    centres = np.array([p.crop_offset[0] + (448 - 1) / 2 for p in layout.patches])
+    x = np.arange(SIZE[1])
+    nearest = np.abs(x[:, None] - centres[None]).argmin(1)  # equal-height crops: the weight falls with |x - centre|
+    row = dominant[100].numpy()
+    tie = np.isclose(np.ptp(np.sort(np.abs(x[:, None] - centres[None]), 1)[:, :2], axis=1), 0)
+    assert (row[~tie] == nearest[~tie]).all() and (row >= 0).all()
