@@ -16,6 +16,7 @@ from typing import Literal, Optional, Union
 
 import torch
 
+from .align import ALIGN_MODES, Align, PatchScales, align_patches
 from .depth_kinds import DepthKind
 from .layout_geometry import MergeGeometry, footprint_box, merge_geometry
 from .patch_camera import PatchLayout
@@ -30,12 +31,14 @@ Weight = Union[Literal["gaussian", "uniform"], Callable[[torch.Tensor, torch.Ten
 class MergedDepth:
     """The merged map of one image: ``depth`` (H, W) float32 metres (0 where not valid), ``valid``
     (H, W) bool, ``coverage`` (H, W) int patches that predicted each pixel, ``spread`` (H, W) weighted
-    standard deviation of the overlapping estimates (0 where coverage is 1)."""
+    standard deviation of the overlapping estimates (0 where coverage is 1); ``patch_scales``, with alignment, what
+    ``align.align_patches`` found."""
 
     depth: torch.Tensor
     valid: torch.Tensor
     coverage: torch.Tensor
     spread: torch.Tensor
+    patch_scales: Optional[PatchScales] = None
 
 
 class DepthAccumulator:
@@ -173,6 +176,8 @@ def merge_patches(
     confidence: Optional[torch.Tensor] = None,
     depth_kind: Optional[DepthKind] = None,
     cache: bool = True,
+    align: Align = "none",
+    anchor: Optional[torch.Tensor] = None,
 ) -> MergedDepth:
     """Merge (N, h, w) patch z-depths into the image camera of ``layout``.
 
@@ -186,6 +191,10 @@ def merge_patches(
     on continuous patch coordinates. ``confidence`` (N, h, w) >= 0 multiplies the weights. The geometry
     (``layout_geometry.merge_geometry``) is cached per layout unless ``cache=False``; the pass itself keeps four
     (H, W) maps whatever N. Accumulates in float32 at least, whatever the input dtype.
+
+    ``align``: ``"none"``; ``"overlap"``, one scale per patch solved on the overlaps (``patchwrap.align``), the
+    patches' weighted mean keeping the metric scale; ``"anchor"``, the same with ``anchor`` (H, W), a full-image
+    depth of the merge's kind (0 where unknown), fixing the global scale. The scales are in ``patch_scales``.
     """
     if not isinstance(patch_depths, torch.Tensor):
         raise TypeError(f"patch_depths must be an (N, h, w) tensor, got {type(patch_depths).__name__}")
@@ -204,12 +213,24 @@ def merge_patches(
         raise ValueError(f"weight must be 'gaussian', 'uniform' or a callable (u, v, h, w) -> log-weight, got {weight!r}")
     if depth_kind is not None and depth_kind not in ("z", "distance"):
         raise ValueError(f"depth_kind must be 'z', 'distance' or None, got {depth_kind!r}")
+    if align not in ALIGN_MODES:
+        raise ValueError(f"align must be one of {', '.join(map(repr, ALIGN_MODES))}, got {align!r}")
+    if align == "anchor":
+        if not isinstance(anchor, torch.Tensor) or tuple(anchor.shape) != tuple(layout.image_size):
+            raise ValueError(f"align='anchor' needs anchor=, an (H, W) = {tuple(layout.image_size)} tensor of full-image "
+                             f"depth (0 where unknown), got {type(anchor).__name__ if anchor is None else tuple(anchor.shape)}")
     acc = torch.promote_types(patch_depths.dtype, torch.float32) if patch_depths.is_floating_point() else torch.float32
     geometry = merge_geometry(layout, patch_depths.device, acc, weight=weight, depth_kind=depth_kind, cache=cache)
     accumulator = DepthAccumulator(geometry)
     depths = clean_depth(patch_depths, acc)
     conf = None if confidence is None else clean_depth(confidence.to(patch_depths.device), acc)
+    scales = None
+    if align != "none":
+        a = None if align == "none" or anchor is None else clean_depth(anchor.to(depths.device), acc)
+        depths, scales = align_patches(geometry, depths, a if align == "anchor" else None)
     complete = complete_patches(depths)
     for i in range(N):
         accumulator.add(i, depths[i], None if conf is None else conf[i], complete=complete[i])
-    return accumulator.result()
+    merged = accumulator.result()
+    merged.patch_scales = scales
+    return merged
