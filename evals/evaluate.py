@@ -10,6 +10,10 @@ degrees off axis and not scored there). For a non-pinhole camera the regions are
 (0-30-60-90-100 degrees: ``metrics.angle_bins``) instead of the thirds, and since methods cover very
 different parts of a wide field of view (``undistort`` sees only its central cone) the report gives each
 method's scored pixels and their share of the ground truth beside its errors.
+Beside AbsRel and d1 the report gives the seam metric (``metrics.seam_score``, issue 14) of each patch method on
+its own valid pixels inside the crop, with the seams where its layout's dominant patch changes
+(``patchwrap.layout_geometry.dominant_patch``), and the same seams scored on the ground truth as the
+reference where that is dense (at least ``DENSE_GROUND_TRUTH`` of the pixels: NYU, rendered depth; not LiDAR).
 Per-image results are appended to ``per_image.jsonl`` as they are computed, so an interrupted run
 continues where it stopped; the report (``report.md``, ``summary.json``, ``per_image.csv``) is made from
 that file. ``run.json`` beside it holds the run's fingerprint (``run_fingerprint``: methods, each wrapper's
@@ -34,13 +38,25 @@ from typing import Any, Optional
 import numpy as np
 
 from patchwrap.io import atomic_write, write_image, write_json
+from patchwrap.layout_geometry import dominant_patch
 from patchwrap.validation import check_image
 from patchwrap.wrapper import PatchWrapper
 
 from .figures import eval_figure, figure_filename
-from .metrics import METRIC_KEYS, aggregate, angle_bins, depth_metrics, region_masks, scored_pixels, to_depth_kind
+from .metrics import (
+    METRIC_KEYS,
+    aggregate,
+    angle_bins,
+    crop_mask,
+    depth_metrics,
+    region_masks,
+    scored_pixels,
+    seam_score,
+    to_depth_kind,
+)
 
-__all__ = ["evaluate", "render_report", "describe_run", "run_fingerprint", "RunMismatchError", "REGIONS", "LOG_FILE", "RUN_FILE"]
+__all__ = ["evaluate", "render_report", "describe_run", "run_fingerprint", "RunMismatchError", "REGIONS", "LOG_FILE", "RUN_FILE",
+           "DENSE_GROUND_TRUTH"]
 
 REGIONS = ("all", "left", "centre", "right")
 #: the regions of a pinhole image (``REGIONS`` after "all"); other cameras have ``metrics.angle_bins`` instead
@@ -48,6 +64,9 @@ THIRDS = REGIONS[1:]
 TABLE_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "d1", "d2", "d3")
 LOG_FILE = "per_image.jsonl"
 RUN_FILE = "run.json"
+#: the share of the (cropped, seen) pixels with ground truth from which it counts as dense: the seam metric's
+#: reference needs depth on both sides of a seam (NYU's Kinect ~70% and rendered depth pass; KITTI's LiDAR ~20% not)
+DENSE_GROUND_TRUTH = 0.5
 #: wrapper settings that say how a run computes, not what: they may change between a run and its resumption
 _EXECUTION_SETTINGS = {"batch_size"}
 
@@ -214,6 +233,26 @@ def _like_with_like(pred: Any, gt_kind: str, camera: Any, K: Any, shape: tuple[i
     return _Scored(depth, valid, pred.layout, gt_kind)
 
 
+def _finite(value: float) -> Optional[float]:
+    """A float for JSON: None where it is NaN (no seam, or not computed)."""
+    return float(value) if np.isfinite(value) else None
+
+
+def _seams(scored: _Scored, wrapper: Any, gt: np.ndarray, truth: np.ndarray, inside: np.ndarray, dense: bool
+           ) -> dict[str, Optional[float]]:
+    """The seam metric of one method's prediction on its own valid pixels ``inside`` (the crop and what the camera
+    sees) and, where the ground truth is ``dense``, of the ground truth on its scored pixels ``truth``: both
+    with the seams of the method's layout (its dominant patch, for the wrapper's merge weight). None: no
+    seam (one patch) or not computed."""
+    layout = scored.layout
+    if layout is None or len(getattr(layout, "patches", ())) < 2:
+        return {"prediction": None, "ground_truth": None}
+    weight = getattr(getattr(wrapper, "settings", None), "weight", "gaussian")
+    dominant = dominant_patch(layout, weight=weight).cpu().numpy()
+    return {"prediction": _finite(seam_score(scored.depth, scored.valid & inside, dominant)),
+            "ground_truth": _finite(seam_score(gt, truth, dominant)) if dense else None}
+
+
 def _done(path: Path) -> dict[str, dict]:
     """Per-image results already computed (a half-written last line from a crash is ignored)."""
     done: dict[str, dict] = {}
@@ -297,12 +336,17 @@ def evaluate(
             regions = {"all": None, **(angle_bins(camera) if wide else region_masks(gt.shape))}
             sees = camera.valid_mask() if camera is not None and (wide or camera.mask is not None) else None
             truth = scored_pixels(np.ones_like(gt), gt, np.ones(gt.shape, bool) if sees is None else sees, **opts)
+            inside = crop_mask(gt.shape, crop) if sees is None else crop_mask(gt.shape, crop) & sees
+            density = float(truth.sum() / max(int(inside.sum()), 1))
             row = {"name": name, "common": {}, "own": {}, "seconds": seconds,
                    "layout": {m: p.layout.describe() for m, p in preds.items()},
                    "camera": "pinhole" if camera is None else camera.model, "depth_kind": gt_kind,
                    "pixels": {"ground_truth": int(truth.sum()),
                               "image": int(gt.size if sees is None else sees.sum()),
-                              "predicted": {m: int(p.valid.sum()) for m, p in scored.items()}}}
+                              "predicted": {m: int(p.valid.sum()) for m, p in scored.items()}},
+                   "seam": {"ground_truth_density": density, "dense": density >= DENSE_GROUND_TRUTH,
+                            "methods": {m: _seams(p, wrappers[m], gt, truth, inside, density >= DENSE_GROUND_TRUTH)
+                                        for m, p in scored.items()}}}
             for method, p in scored.items():
                 row["common"][method] = _score(p.depth, gt, common, regions, **opts)
                 row["own"][method] = _score(p.depth, gt, p.valid, regions, **opts)
@@ -414,6 +458,28 @@ def _coverage(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], met
     return out
 
 
+def _seam_summary(rows: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
+    """Per method the mean seam metric over the images that have one (``prediction``), and over the images with
+    dense ground truth that of the ground truth with the same seams (``ground_truth``, the reference); None
+    where no image has it. Rows of earlier versions without seams count as images without."""
+    seams = [r["seam"] for r in rows if isinstance(r.get("seam"), Mapping)]
+    dense = sum(bool(s["dense"]) for s in seams)
+    out: dict[str, Any] = {"dense_images": dense, "sparse_images": len(seams) - dense,
+                           "max_ground_truth_density": max((s["ground_truth_density"] for s in seams), default=None),
+                           "methods": {}}
+    for m in methods:
+        per = [s["methods"][m] for s in seams if m in s["methods"]]
+        pred = [v["prediction"] for v in per if v["prediction"] is not None]
+        ref = [v["ground_truth"] for v in per if v["ground_truth"] is not None]
+        out["methods"][m] = {"prediction": float(np.mean(pred)) if pred else None, "images": len(pred),
+                             "ground_truth": float(np.mean(ref)) if ref else None, "reference_images": len(ref)}
+    return out
+
+
+def _seam_text(v: Optional[float]) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
 def _share(v: Optional[float]) -> str:
     return "?" if v is None else f"{100 * v:.1f}%"
 
@@ -447,6 +513,7 @@ def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequenc
             summary[pixels][m] = {reg: aggregate([r[pixels][m][reg] for r in rows if reg in r[pixels][m]])
                                   for reg in regions}
     summary["coverage"] = _coverage(rows, summary, methods)
+    summary["seam"] = _seam_summary(rows, methods)
     kinds = sorted({str(r.get("depth_kind", "z")) for r in rows})
     cameras = sorted({str(r.get("camera", "pinhole")) for r in rows})
     summary["depth_kinds"], summary["cameras"] = kinds, cameras
@@ -459,10 +526,25 @@ def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequenc
                                for k in kinds)
                      + "), every prediction converted to it")
     lines += ["", "Common pixels (every method predicts them), whole image:", "",
-              "| method | " + " | ".join(TABLE_KEYS) + " | pixels |", "|---" * (len(TABLE_KEYS) + 2) + "|"]
+              "| method | " + " | ".join(TABLE_KEYS) + " | seam | seam (GT) | pixels |",
+              "|---" * (len(TABLE_KEYS) + 4) + "|"]
+    seam = summary["seam"]
     for m in methods:
-        a = summary["common"][m]["all"]
-        lines.append(f"| {m} | " + " | ".join(f"{a[k]:.4f}" for k in TABLE_KEYS) + f" | {a['pixels']} |")
+        a, s = summary["common"][m]["all"], seam["methods"][m]
+        lines.append(f"| {m} | " + " | ".join(f"{a[k]:.4f}" for k in TABLE_KEYS)
+                     + f" | {_seam_text(s['prediction'])} | {_seam_text(s['ground_truth'])} | {a['pixels']} |")
+    lines += ["", "seam: the seam metric (`metrics.seam_score`), the jump in log depth across the seams of the method's "
+              "patches over the steps beside them, on its own valid pixels; about 1: no rougher than the surface "
+              "around, lower is better; - = no seam (one patch, e.g. full)."]
+    if seam["dense_images"]:
+        lines.append(f"seam (GT): the same seams on the ground truth, the reference (real scenes have edges too), "
+                     f"over the {seam['dense_images']} image(s) with dense ground truth"
+                     + (f"; skipped on {seam['sparse_images']} with sparse ground truth." if seam["sparse_images"]
+                        else "."))
+    elif seam["sparse_images"]:
+        lines.append(f"seam (GT): not computed: the ground truth is sparse (at most "
+                     f"{_share(seam['max_ground_truth_density'])} of the pixels, under {_share(DENSE_GROUND_TRUTH)}; "
+                     "LiDAR), and a seam's reference needs depth on both sides of it.")
     thirds = [reg for reg in THIRDS if reg in regions]
     if thirds:
         lines += ["", "By image thirds, common pixels (abs_rel / d1):", "",
@@ -493,12 +575,14 @@ def render_report(rows: Sequence[Mapping[str, Any]], out: Path, methods: Sequenc
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(text))
     buf = io.StringIO()
     writer = csv.writer(buf)
-    writer.writerow(["image", "method", "pixels_set", *METRIC_KEYS, "pixels"])
+    writer.writerow(["image", "method", "pixels_set", *METRIC_KEYS, "pixels", "seam", "seam_ground_truth"])
     for r in rows:
         for m in methods:
+            s = r.get("seam", {}).get("methods", {}).get(m, {})
             for pixels in ("common", "own"):
                 a = r[pixels][m]["all"]
-                writer.writerow([r["name"], m, pixels, *(a[k] for k in METRIC_KEYS), a["pixels"]])
+                writer.writerow([r["name"], m, pixels, *(a[k] for k in METRIC_KEYS), a["pixels"],
+                                 *("" if s.get(k) is None else s[k] for k in ("prediction", "ground_truth"))])
     atomic_write(out / "per_image.csv", lambda tmp: Path(tmp).write_text(buf.getvalue()))
     summary["report"] = text
     return summary

@@ -10,6 +10,11 @@ of one kind ("z" or "distance") into the ground truth's kind along the camera's 
 (z = distance * rhat_z; z is undefined where rhat_z <= 0, those pixels become invalid: not scored).
 ``angle_bins`` are the regions of off-axis angle (0-30-60-90-100 degrees and beyond), the fisheye
 version of the paper's image thirds (``region_masks``, kept for pinhole images).
+
+Seams (issue 14): ``seam_score`` compares the change of log depth across the seams of a merge (where
+``patchwrap.layout_geometry.dominant_patch`` changes) with the change beside them; about 1 when the seams are
+no rougher than the surface around them, lower is better. The same seams on dense ground truth give the
+reference (real scenes have edges too).
 """
 
 from __future__ import annotations
@@ -22,7 +27,8 @@ import numpy as np
 import torch
 
 __all__ = ["METRIC_KEYS", "depth_metrics", "aggregate", "crop_mask", "region_masks", "scored_pixels", "Crop",
-           "DEPTH_KINDS", "ANGLE_EDGES_DEG", "to_depth_kind", "angle_bins", "angle_bin_names"]
+           "DEPTH_KINDS", "ANGLE_EDGES_DEG", "to_depth_kind", "angle_bins", "angle_bin_names", "seam_score",
+           "seam_samples", "SEAM_BAND"]
 
 METRIC_KEYS = ("d1", "d2", "d3", "abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "log10")
 Crop = Optional[Literal["garg", "eigen", "nyu_eigen", "kb"]]
@@ -33,6 +39,10 @@ DEPTH_KINDS = ("z", "distance")
 #: edges (degrees off the optical axis) of the ``angle_bins``: DESIGN.md's 0-30-60-90-100, then the rest of the
 #: sphere (a panorama, a fisheye wider than 200 degrees)
 ANGLE_EDGES_DEG = (0.0, 30.0, 60.0, 90.0, 100.0, 180.0)
+#: half-width (pixels) of the band a seam's jump is measured over: the Gaussian merge blends two patches over
+#: about +-6 pixels around the dominant-patch boundary (3 patches on a KITTI frame: 95% of the step inside); a
+#: seam then needs 19 valid pixels of each patch beside it
+SEAM_BAND = 6
 
 
 def _numpy(x: ArrayLike, name: str) -> np.ndarray:
@@ -206,3 +216,85 @@ def angle_bins(camera: Any, edges: Sequence[float] = ANGLE_EDGES_DEG) -> dict[st
         last = i == len(names) - 1
         out[name] = seen & (deg >= a) & ((deg <= b + 1e-9) if last else (deg < b))
     return out
+
+
+def _seams_along_rows(logd: np.ndarray, ok: np.ndarray, dominant: np.ndarray, band: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """|jump| and |steps| (``seam_samples``) at the seams between horizontally adjacent pixels (x, x + 1)."""
+    H, W = dominant.shape
+    reach = 3 * band + 1  # the windows use pixels x - reach .. x and x + 1 .. x + 1 + reach
+    a, b = dominant[:, :-1], dominant[:, 1:]
+    ys, xs = np.nonzero((a != b) & (a >= 0) & (b >= 0))
+    inside = (xs >= reach) & (xs + 1 + reach < W)
+    ys, xs = ys[inside], xs[inside]
+    o = np.arange(reach + 1)
+    rows, left, right = ys[:, None], xs[:, None] - o, xs[:, None] + 1 + o
+    single = ((dominant[rows, left] == dominant[ys, xs][:, None]) & ok[rows, left]).all(1)
+    single &= ((dominant[rows, right] == dominant[ys, xs + 1][:, None]) & ok[rows, right]).all(1)
+    ys, xs = ys[single], xs[single]
+    near_l, far_l = logd[ys, xs - band], logd[ys, xs - reach]
+    near_r, far_r = logd[ys, xs + 1 + band], logd[ys, xs + 1 + reach]
+    return np.abs(near_r - near_l), np.abs(np.concatenate([near_l - far_l, far_r - near_r]))
+
+
+def seam_samples(depth: ArrayLike, valid: Optional[ArrayLike], dominant: ArrayLike, *, band: int = SEAM_BAND
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The raw samples of ``seam_score``: |jump| per seam pixel pair and |step| of its neighbouring windows
+    (two per pair, one on each side), in log depth (natural log, so unitless: 0.1 is about a 10% step).
+
+    A seam pixel pair is two horizontally or vertically adjacent pixels whose ``dominant`` patches differ (both
+    >= 0). Along that pair's direction (the seam's normal, to the pixel grid), with ``b = band``: the jump is the
+    change of log depth over the 2b + 1 steps straddling the seam, x - b to x + 1 + b; the neighbouring steps
+    are the changes over the 2b + 1 steps just outside it on each side (x - 3b - 1 to x - b and x + 1 + b to
+    x + 3b + 2). A pair counts only where all 6b + 4 pixels are valid (``valid``, depth > 0 and finite) and
+    those on each side belong to that side's patch, so every window lies on valid pixels of a single patch.
+    """
+    d = _numpy(depth, "depth").astype(np.float64)
+    dom = _numpy(dominant, "dominant").astype(np.int64)
+    if d.shape != dom.shape:
+        raise ValueError(f"depth {d.shape} and dominant {dom.shape} must have the same shape")
+    if int(band) != band or band < 0:
+        raise ValueError(f"band must be an integer >= 0, got {band!r}")
+    ok = np.isfinite(d) & (d > 0)
+    if valid is not None:
+        v = _numpy(valid, "valid").astype(bool)
+        if v.shape != d.shape:
+            raise ValueError(f"depth {d.shape} and valid {v.shape} must have the same shape")
+        ok &= v
+    logd = np.log(np.where(ok, d, 1.0))
+    across_cols = _seams_along_rows(logd, ok, dom, int(band))
+    across_rows = _seams_along_rows(logd.T, ok.T, dom.T, int(band))
+    return (np.concatenate([across_cols[0], across_rows[0]]), np.concatenate([across_cols[1], across_rows[1]]))
+
+
+def seam_score(depth: ArrayLike, valid: Optional[ArrayLike], dominant: ArrayLike, *, band: int = SEAM_BAND,
+               eps: float = 1e-6) -> float:
+    """How much rougher a merged depth map is across its seams than beside them: median |jump| over the seam
+    pixel pairs / (median |step| of their neighbouring windows + ``eps``), in log depth (``seam_samples``).
+
+    ``depth`` (H, W) metres (any positive unit: the score is invariant to a global scale), ``valid`` (H, W) bool
+    or None (then depth > 0 and finite), ``dominant`` (H, W) int: per pixel the index of the patch whose merge
+    weight is the largest, -1 where none sees it (``patchwrap.layout_geometry.dominant_patch(layout)``).
+    numpy arrays or torch tensors.
+
+    Lower is better: about 1 means the seams are no rougher than the surface around them (a smooth surface
+    changes by as much over the band as over the windows beside it); two patches whose scales differ by a
+    factor s add about |log s| to every jump across their seam. Computed on dense ground truth with the same
+    ``dominant`` it is the reference a prediction is judged against: about 1 as well, since the seams are
+    placed independently of the scene's edges.
+    Returns NaN where there is no seam pixel pair (a one-patch layout, patches that do not touch, seams with
+    too few valid pixels around them).
+
+    Why this form: the jump is measured over a band of 2 ``band`` + 1 pixels, not between two adjacent
+    pixels, because the Gaussian merge spreads a disagreement between patches over about a dozen pixels
+    (the default 3-patch warp layout of a KITTI frame, patches scaled 0.9 and 1.1: the largest single-pixel
+    step is a sixth of the whole, so a one-pixel jump against the steps 2-4 pixels away reads only about 2;
+    ``band=0``, a one-pixel jump against the adjacent steps, reads 1.2; the default band, 21). A ratio
+    of medians rather than the median of per-pair ratios, because surfaces that are flat along the normal
+    (fronto-parallel walls, quantised ground truth) make single ratios 0/0; medians rather than means, so
+    real depth edges that cross a seam at a few pixels, or lie in a neighbouring window, move it little.
+    """
+    jumps, steps = seam_samples(depth, valid, dominant, band=band)
+    if jumps.size == 0:
+        return float("nan")
+    return float(np.median(jumps) / (np.median(steps) + eps))

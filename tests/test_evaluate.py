@@ -1,5 +1,5 @@
 """patchwrap.evals.evaluate and `patchwrap eval`: oracles score perfectly, common pixels, resuming (only into
-a folder whose run.json is the run's own)."""
+a folder whose run.json is the run's own), the seam column and its reference on dense ground truth."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import pytest
 
 from patchwrap import PatchWrapper
 from patchwrap.cli import main
+from patchwrap.evals.datasets import ManifestDataset
 from patchwrap.evals.evaluate import RunMismatchError, evaluate
 from patchwrap.synthetic import DistanceOracle, demo_camera, render_scene
 
@@ -276,3 +277,57 @@ def test_report_without_caller_details_says_the_checkpoint_is_not_recorded(tmp_p
     assert "- Model: patchwrap.synthetic.DistanceOracle\n" in report
     assert "- Checkpoint: not recorded" in report and "- Data: in-memory items, 1 images (scene_0)" in report
     assert "- Crop: none" in report
+
+
+def seam_row(report, method):
+    """The seam and seam (GT) cells of ``method`` in the report's first table."""
+    lines = report.splitlines()
+    header = next(line for line in lines if line.startswith("| method | abs_rel | sq_rel"))
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    row = next(line for line in lines if line.startswith(f"| {method} |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    return cells[cols.index("seam")], cells[cols.index("seam (GT)")]
+
+
+def test_seam_column_beside_abs_rel_and_its_reference_on_dense_ground_truth(tmp_path):
+    wrappers = {"full": PatchWrapper(DistanceOracle(), method="full"),
+                "crop": PatchWrapper(DistanceOracle(), method="crop", patch_size=(96, 144)),
+                "warp": PatchWrapper(DistanceOracle(), method="warp", patch_size=(96, 144))}
+    summary = evaluate(wrappers, scene_items(2), tmp_path, progress=False, figures=0)
+    seam = summary["seam"]
+    assert seam["dense_images"] == 2 and seam["sparse_images"] == 0
+    for m in ("crop", "warp"):  # an oracle's merge is as smooth across its seams as the scene
+        s = seam["methods"][m]
+        assert s["images"] == s["reference_images"] == 2
+        assert 0.5 < s["prediction"] < 1.2 and 0.5 < s["ground_truth"] < 1.2, (m, s)
+        assert all(np.isfinite(float(c)) for c in seam_row(summary["report"], m))
+    assert seam["methods"]["full"]["prediction"] is None and seam_row(summary["report"], "full") == ("-", "-")
+    assert "over the 2 image(s) with dense ground truth" in summary["report"]
+    header, row = (tmp_path / "per_image.csv").read_text().splitlines()[:2]
+    assert header.endswith(",pixels,seam,seam_ground_truth") and row.startswith("scene_0,full,") and row.endswith(",,")
+
+    sparse = scene_items(1)
+    keep = np.random.default_rng(0).random(sparse[0]["depth"].shape) < 0.2  # LiDAR-like: a fifth of the pixels
+    sparse[0]["depth"] = np.where(keep, sparse[0]["depth"], 0.0).astype(np.float32)
+    summary = evaluate({"warp": wrappers["warp"]}, sparse, tmp_path / "sparse", progress=False, figures=0)
+    assert summary["seam"]["methods"]["warp"]["ground_truth"] is None
+    assert np.isfinite(summary["seam"]["methods"]["warp"]["prediction"])
+    assert "seam (GT): not computed: the ground truth is sparse" in summary["report"]
+
+
+def test_seam_reference_on_a_real_nyu_frame(tmp_path):
+    """NYU's Kinect depth is dense (about 70% of the pixels, more inside the Eigen crop): warp's seam and its
+    reference on the ground truth are both reported, finite."""
+    from conftest import require_data
+
+    item = next(iter(ManifestDataset(require_data("nyu"))))
+    warp = PatchWrapper(DistanceOracle(), method="warp", invalid_depth="mask")
+    with pytest.warns(RuntimeWarning, match="masking"):  # the oracle reads depth 0 off black pixels: masked
+        summary = evaluate({"warp": warp}, [item], tmp_path, progress=False, figures=0, crop="nyu_eigen",
+                           max_depth=10.0)
+    seam = summary["seam"]
+    assert seam["dense_images"] == 1 and seam["max_ground_truth_density"] > 0.5
+    s = seam["methods"]["warp"]
+    assert np.isfinite(s["prediction"]) and np.isfinite(s["ground_truth"])
+    cells = seam_row(summary["report"], "warp")
+    assert all(np.isfinite(float(c)) for c in cells)

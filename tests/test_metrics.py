@@ -1,4 +1,5 @@
-"""patchwrap.evals.metrics: hand-computed values, an independent implementation, crops and regions."""
+"""patchwrap.evals.metrics: hand-computed values, an independent implementation, crops and regions; the seam
+metric (issue 14) on synthetic dominant maps, a real KITTI layout and a real Gaussian merge."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from patchwrap.evals.metrics import METRIC_KEYS, aggregate, crop_mask, depth_metrics, region_masks
+from patchwrap.evals.metrics import METRIC_KEYS, SEAM_BAND, aggregate, crop_mask, depth_metrics, region_masks, seam_score
 
 
 def reference(pred, gt, min_depth=1e-3, max_depth=80.0):
@@ -195,3 +196,136 @@ def test_angle_bins_of_a_fisheye():
     assert angle_bin_names(math.radians(60)) == ["0-30 deg", "30-60 deg"]
     by_array = angle_bins(camera.off_axis_angle())
     assert all(np.array_equal(by_array[k], bins[k]) for k in bins)
+
+
+# --- issue 14: the seam metric ---
+
+KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
+
+
+def tilted_plane(size, K=KITTI_K):
+    """z (H, W) of a plane seen by the pinhole K: 10 m on axis, receding to the right and downwards."""
+    v, u = np.mgrid[: size[0], : size[1]].astype(np.float64)
+    x, y = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+    return 10.0 / (1.0 + 0.2 * x + 0.3 * y)
+
+
+def strips(size, n):
+    """A dominant map of n vertical strips of equal width: seams between columns only."""
+    return np.broadcast_to(np.arange(size[1]) * n // size[1], size).copy()
+
+
+def scaled(depth, dominant, factors):
+    """``depth`` with each dominant region multiplied by its patch's factor (a hard per-patch scale error)."""
+    return depth * np.where(dominant >= 0, np.asarray(factors)[np.maximum(dominant, 0)], 1.0)
+
+
+def kitti_dominant(method="warp"):
+    from patchwrap.constraints import InputConstraints
+    from patchwrap.layout import _plan_layout
+    from patchwrap.layout_geometry import dominant_patch
+
+    layout = _plan_layout((375, 1242), KITTI_K, constraints=InputConstraints(), method=method)
+    return dominant_patch(layout).numpy(), len(layout.patches)
+
+
+def test_seam_score_by_hand_with_one_pixel_band():
+    log_depth = 0.01 * np.array([0, 1, 2, 3, 5, 6, 7, 8], np.float64)  # a 0.02 jump between columns 3 and 4
+    depth = np.exp(log_depth)[None].repeat(3, 0)
+    dominant = np.array([0, 0, 0, 0, 1, 1, 1, 1])[None].repeat(3, 0)
+    assert seam_score(depth, None, dominant, band=0) == pytest.approx(2.0, rel=1e-3)  # 0.02 / 0.01
+    assert seam_score(depth.T, None, dominant.T, band=0) == pytest.approx(2.0, rel=1e-3)  # across rows alike
+    valid = np.ones(depth.shape, bool)
+    valid[:, 2] = False  # every window now touches an invalid pixel
+    assert math.isnan(seam_score(depth, valid, dominant, band=0))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_per_patch_scale_errors_on_a_kitti_layout_show_as_seams(seed):
+    """A smooth surface cut into the dominant regions of the default warp layout: exact, the seams are as smooth
+    as the surface (about 1); each region scaled by a factor in [0.85, 1.15], well above 1."""
+    dominant, n = kitti_dominant()
+    assert n == 3 and (dominant >= 0).mean() > 0.8
+    z = tilted_plane(dominant.shape)
+    exact = seam_score(z, None, dominant)
+    assert 0.9 < exact < 1.1, exact
+    factors = np.random.default_rng(seed).uniform(0.85, 1.15, n)
+    assert seam_score(scaled(z, dominant, factors), None, dominant) > 5.0
+
+
+def test_crop_layout_and_torch_input():
+    dominant, n = kitti_dominant("crop")
+    z = tilted_plane(dominant.shape)
+    bad = scaled(z, dominant, [1.1, 0.9, 1.05])
+    ours = seam_score(torch.from_numpy(bad), torch.ones(dominant.shape, dtype=torch.bool), torch.from_numpy(dominant))
+    assert ours == seam_score(bad, None, dominant) and ours > 20.0
+    assert seam_score(z, None, dominant) < 1.1
+
+
+def test_a_real_gaussian_merge_of_disagreeing_patches_shows_its_seams():
+    """The wrapper's own merge blends the patches over a few pixels: the score still tells it from an exact merge."""
+    from patchwrap import PatchWrapper
+    from patchwrap.layout_geometry import dominant_patch
+    from patchwrap.synthetic import DistanceOracle, render_scene
+
+    factors = torch.tensor([0.9, 1.1, 0.95])
+
+    class ScaledPatches(DistanceOracle):
+        def forward(self, images, K):
+            return super().forward(images, K) * factors[: images.shape[0], None, None]
+
+    image, z = render_scene((375, 1242), KITTI_K)
+    good = PatchWrapper(DistanceOracle(), batch_size=8).predict(image, KITTI_K)
+    bad = PatchWrapper(ScaledPatches(), batch_size=8).predict(image, KITTI_K)
+    dominant = dominant_patch(bad.layout)
+    assert len(bad.layout.patches) == 3
+    exact, seams = seam_score(good.depth, good.valid, dominant), seam_score(bad.depth, bad.valid, dominant)
+    reference = seam_score(z.numpy(), None, dominant)
+    assert exact < 1.1 and reference < 1.1 and seams > 10.0, (exact, reference, seams)
+    assert seam_score(bad.depth, bad.valid, dominant, band=0) < 2.0  # a one-pixel jump misses most of the blend
+
+
+def test_no_seams_give_nan():
+    z = tilted_plane((60, 200))
+    assert math.isnan(seam_score(z, None, np.zeros(z.shape, np.int64)))  # one patch
+    apart = np.full(z.shape, -1)
+    apart[:, :80], apart[:, 120:] = 0, 1  # two patches that do not touch: only edges against unseen pixels
+    assert math.isnan(seam_score(z, None, apart))
+    narrow = strips((60, 20), 2)  # a seam, but too little of either patch beside it for the windows
+    assert math.isnan(seam_score(z[:, :20], None, narrow))
+    assert not math.isnan(seam_score(z[:, :20], None, narrow, band=1))
+
+
+def test_scene_edges_off_the_seams_do_not_raise_the_score():
+    size = (90, 300)
+    dominant = strips(size, 3)  # seams between columns 99 | 100 and 199 | 200
+    z = tilted_plane(size)
+    baseline = seam_score(z, None, dominant)
+    edged = z.copy()
+    edged[:, 50:] *= 1.5  # an occluding edge in the middle of the first patch
+    edged[40:] *= 0.7  # a horizontal edge that crosses both seams
+    edged[60:75, 140:160] *= 0.5  # an object inside the middle patch
+    assert seam_score(edged, None, dominant) <= baseline * 1.01
+    beside = z.copy()
+    beside[:, 100 + SEAM_BAND + 4:] *= 1.5  # an edge just past the band, in a neighbouring window
+    assert seam_score(beside, None, dominant) <= baseline * 1.01
+    on = z.copy()
+    on[:, 100:] *= 1.5  # an edge on a seam is a jump there (why dense ground truth is the reference)
+    assert seam_score(on, None, dominant) > 5 * baseline
+    bad = scaled(z, dominant, [0.9, 1.1, 0.95])
+    assert seam_score(bad * np.where(edged > 0, edged / z, 1.0), None, dominant) == pytest.approx(
+        seam_score(bad, None, dominant), rel=0.05)
+
+
+def test_seam_score_is_invariant_to_a_global_depth_scale():
+    dominant, n = kitti_dominant()
+    bad = scaled(tilted_plane(dominant.shape), dominant, [1.12, 0.88, 1.0])
+    for s in (1e-3, 0.5, 37.0):
+        assert seam_score(s * bad, None, dominant) == pytest.approx(seam_score(bad, None, dominant), rel=1e-6)
+
+
+def test_seam_score_bad_input():
+    with pytest.raises(ValueError, match="same shape"):
+        seam_score(np.ones((4, 4)), None, np.zeros((4, 5)))
+    with pytest.raises(ValueError, match="band"):
+        seam_score(np.ones((4, 4)), None, np.zeros((4, 4)), band=-1)
