@@ -22,6 +22,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .adapter import CallableAdapter, PatchModel, as_patch_model, model_device
+from .align import Align, PatchScales, align_patches
 from .cache import ToleranceCache
 from .cameras import Camera
 from .constraints import InputConstraints
@@ -78,6 +79,7 @@ class WrapperSettings(BaseModel):
     weight: Union[Literal["gaussian", "uniform"], Callable] = "gaussian"
     dtype: Optional[Literal["float32", "float16", "bfloat16"]] = None
     invalid_depth: Literal["raise", "mask"] = "raise"
+    align: Align = "none"
     depth_kind: Optional[DepthKind] = None
     down: tuple[float, float, float] = DEFAULT_DOWN
     undistort_fov: float = Field(DEFAULT_UNDISTORT_FOV, ge=1.0, lt=179.0)
@@ -113,7 +115,8 @@ class WrapperSettings(BaseModel):
 class DepthPrediction:
     """Merged prediction: ``depth`` (H, W) or (B, H, W) float32 metres of kind ``depth_kind`` ("z": z-depth,
     "distance": along each pixel's ray), 0 where not ``valid``; ``coverage`` patches per pixel; ``spread``
-    weighted std of the overlapping estimates; ``layout`` a PatchLayout (a list for a batch)."""
+    weighted std of the overlapping estimates; ``layout`` a PatchLayout (a list for a batch); ``patch_scales``,
+    with ``align``, the per-patch scales and overlap residuals (``patchwrap.align.PatchScales``)."""
 
     depth: Any
     valid: Any
@@ -121,6 +124,7 @@ class DepthPrediction:
     spread: Any
     layout: Union[PatchLayout, list[PatchLayout]]
     depth_kind: DepthKind = "z"
+    patch_scales: Union[PatchScales, list[PatchScales], None] = None
 
     def points(self) -> Any:
         """The point map in the source camera frame, (H, W, 3) or (B, H, W, 3) metres, 0 where not valid
@@ -177,6 +181,7 @@ def predict_patches(
     depth_kind: Optional[DepthKind] = None,
     cache: bool = True,
     image_range: Optional[torch.Tensor] = None,
+    anchors: Optional[Sequence[Optional[torch.Tensor]]] = None,
 ) -> list[MergedDepth]:
     """Run ``model`` on every patch of ``layouts`` (one per image of ``images``: (B, 3, H, W), or B (3, H, W) tensors
     of any sizes) and merge.
@@ -192,6 +197,10 @@ def predict_patches(
     host synchronisation on CUDA), with ``image_range`` (the float images' (min, max) on the device, left
     unchecked by ``check_image(check_range=False)``) when given. With ``invalid_depth="mask"``, ``on_masked(n)``
     hears of the masked pixels (default: a warning).
+
+    With ``settings.align`` other than ``"none"`` the patches of an image are held until all are predicted, scaled
+    per patch (``patchwrap.align``; ``anchors``: per image an (H, W) full-image depth of the merge's kind for
+    ``"anchor"``) and merged; the scales are in ``MergedDepth.patch_scales``.
     """
     groups: dict[tuple[tuple[int, int], float, bool], list[int]] = {}
     for b, lay in enumerate(layouts):
@@ -212,6 +221,10 @@ def predict_patches(
         tf = plan_model_input(size, constraints, scale)
         step = batch_patches(settings.batch_size, tf.input_size)
         pairs = [(j, i) for j, g in enumerate(sampling) for i in range(len(g))]
+        # alignment needs every patch of an image before it merges any: the one mode that holds them
+        held: Optional[list[list[Any]]] = None
+        if settings.align != "none":
+            held = [[None] * len(g) for g in sampling]
         for s in range(0, len(pairs), step):
             segments = _segments(pairs[s : s + step])
             patches = _cat([sample_patches(source[j], sampling[j], i0, i1, fill) for j, i0, i1 in segments])
@@ -231,10 +244,17 @@ def predict_patches(
             k = 0
             for j, i0, i1 in segments:
                 for i in range(i0, i1):
-                    accumulators[j].add(i, d[k], None if c is None else c[k], complete=complete[k])
+                    if held is not None:
+                        held[j][i] = (d[k], None if c is None else c[k])
+                    else:
+                        accumulators[j].add(i, d[k], None if c is None else c[k], complete=complete[k])
                     k += 1
-        for b, acc in zip(members, accumulators):
+        for j, (b, acc) in enumerate(zip(members, accumulators)):
+            scales = None
+            if held is not None:
+                scales = _aligned_merge(acc, held[j], None if anchors is None else anchors[b])
             results[b] = acc.result()
+            results[b].patch_scales = scales
     if image_range is None:
         n = int(n_bad)
     else:
@@ -281,6 +301,15 @@ def _checked_depth(d: torch.Tensor, valid: torch.Tensor, seeing: list[bool], n_v
     return d, n_valid - positive.sum().to(torch.int64), complete_patches(d, positive)
 
 
+def _aligned_merge(accumulator: DepthAccumulator, held: list[Any], anchor: Optional[torch.Tensor]) -> PatchScales:
+    """Scale the held (depth, confidence) of every patch of one image by the alignment and merge them."""
+    scaled, scales = align_patches(accumulator.geometry, torch.stack([d for d, _ in held]), anchor)
+    complete = complete_patches(scaled)
+    for i, (_, confidence) in enumerate(held):
+        accumulator.add(i, scaled[i], confidence, complete=complete[i])
+    return scales
+
+
 def _cat(tensors: list[torch.Tensor]) -> torch.Tensor:
     return tensors[0] if len(tensors) == 1 else torch.cat(tensors)
 
@@ -311,6 +340,11 @@ class PatchWrapper:
     pixels of a patch when ``patch_size`` is None (``plan_layout``): ``"auto"`` = the constraints'
     ``pixel_budget``, else 0.5 Mpx with a warning when nothing else bounds the patch; None lifts it.
     Each kind of warning (a crop's focal, the default pixel bound, masked depth) is given once per wrapper.
+
+    ``align``: ``"none"`` (the default); ``"overlap"``, one scale per patch solved where patches overlap, their
+    weighted mean keeping the metric scale; ``"anchor"``, the same fixed by one more model call on the whole image
+    (``method="full"`` for pinhole sources, the ``undistort`` view for fisheyes and panoramas). Alignment holds an
+    image's patch predictions until all are in (N x h x w floats), the one mode that does.
     """
 
     _CACHE_SIZE = 32
@@ -333,6 +367,7 @@ class PatchWrapper:
         weight: Weight = "gaussian",
         dtype: Union[str, torch.dtype, None] = None,
         invalid_depth: Literal["raise", "mask"] = "raise",
+        align: Align = "none",
         depth_kind: Optional[DepthKind] = None,
         down: Sequence[float] = DEFAULT_DOWN,
         undistort_fov: float = DEFAULT_UNDISTORT_FOV,
@@ -354,7 +389,8 @@ class PatchWrapper:
         self.settings = WrapperSettings(
             method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows, padding=padding,
             rotation=rotation, batch_size=batch_size, max_patch_pixels=max_patch_pixels, weight=weight, dtype=dtype,
-            invalid_depth=invalid_depth, depth_kind=depth_kind, down=tuple(down), undistort_fov=undistort_fov,
+            invalid_depth=invalid_depth, align=align, depth_kind=depth_kind, down=tuple(down),
+            undistort_fov=undistort_fov,
         )
         self.device = torch.device(device) if device is not None else model_device(model)
         self._call = as_patch_model(model)
@@ -531,9 +567,12 @@ class PatchWrapper:
         self._enter_eval()
         try:
             with torch.no_grad():
+                anchors = None
+                if self.settings.align == "anchor":
+                    anchors = self._anchors(images, layouts, constraints, kinds, on_masked)
                 merged = predict_patches(self._call, images, layouts, constraints=constraints,
                                          settings=self.settings, device=self.device, on_masked=on_masked,
-                                         depth_kind=kind, image_range=image_range)
+                                         depth_kind=kind, image_range=image_range, anchors=anchors)
         finally:
             self._leave_eval()
         if masked[0]:
@@ -545,6 +584,26 @@ class PatchWrapper:
         if "z" in kinds:
             self._warn_kind(merged, [lay for lay, k in zip(layouts, kinds) if k == "z"], "z")
         return merged, kinds
+
+    def _anchors(self, images: Any, layouts: list[PatchLayout], constraints: InputConstraints, kinds: list[str],
+                 on_masked: Callable[[int], None]) -> list[torch.Tensor]:
+        """The full-image depth of every image, of its merge's kind, for ``align="anchor"``: the whole image at the
+        model's terms for pinhole sources, the undistorted view for other cameras."""
+        settings = self.settings.model_copy(update={"align": "none"})
+        out = []
+        for b, (lay, kind) in enumerate(zip(layouts, kinds)):
+            method = "full" if lay.camera is None or lay.camera.is_pinhole else "undistort"
+            anchor_settings = settings.model_copy(update={"method": method, "patch_size": None, "num_patches": None,
+                                                          "focal": None, "rows": 1, "padding": None})
+            camera = lay.camera if lay.camera is not None else lay.K
+            anchor_layout = _plan_layout(lay.image_size, camera, constraints=constraints, method=method,
+                                         max_patch_pixels=anchor_settings.max_patch_pixels, down=settings.down,
+                                         undistort_fov=settings.undistort_fov)
+            (merged,) = predict_patches(self._call, [images[b]], [anchor_layout], constraints=constraints,
+                                        settings=anchor_settings, device=self.device, on_masked=on_masked,
+                                        depth_kind=kind)
+            out.append(merged.depth)
+        return out
 
     def _warn_kind(self, merged: list[MergedDepth], layouts: list[PatchLayout], kind: str) -> None:
         if kind != "z":
@@ -579,4 +638,6 @@ class PatchWrapper:
         for name in ("depth", "valid", "coverage", "spread"):
             t = torch.stack([getattr(m, name) for m in merged]) if batched else getattr(merged[0], name)
             fields[name] = t.cpu().numpy() if was_numpy else t.to(image.device)
-        return DepthPrediction(**fields, layout=layouts if batched else layouts[0], depth_kind=kind)
+        scales = [m.patch_scales for m in merged]
+        return DepthPrediction(**fields, layout=layouts if batched else layouts[0], depth_kind=kind,
+                               patch_scales=(scales if batched else scales[0]) if any(scales) else None)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from patchwrap import InputConstraints, extract_patches
+from patchwrap import InputConstraints, PatchWrapper, extract_patches
 from patchwrap.align import solve_patch_scales
 from patchwrap.layout import _plan_layout
 from patchwrap.merge import merge_patches
@@ -104,3 +104,58 @@ def test_the_solve_on_a_chain_with_known_offsets():
     expected = truth - truth.mean()
     assert np.abs(s - expected).max() < 1e-3 and abs(s.mean()) < 1e-12
     assert after[1] < 1e-4 < before[1]
+
+
+class ScaledOracle(torch.nn.Module):
+    """The exact oracle with a per-patch scale error in [0.85, 1.15] drawn from each patch's content (a model whose
+    metric scale wobbles with what it sees); inputs wider than ``exact_from`` (a full-image anchor) stay exact."""
+
+    def __init__(self, exact_from: int = 10_000) -> None:
+        super().__init__()
+        self.oracle, self.exact_from = DistanceOracle(), exact_from
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        depth = self.oracle(images, K)
+        if images.shape[-1] >= self.exact_from:
+            return depth
+        code = (images.double().mean(dim=(1, 2, 3)) * 1e4) % 1.0
+        return depth * (0.85 + 0.3 * code).float().view(-1, 1, 1)
+
+
+def _wrapper_errors(camera, image, truth, align, **kw):
+    pred = PatchWrapper(ScaledOracle(exact_from=kw.pop("exact_from", 10_000)), align=align, **kw).predict(image,
+                                                                                                           camera)
+    valid = pred.valid.numpy() & (truth.numpy() > 0)
+    ratio = pred.depth.numpy()[valid] / truth.numpy()[valid]
+    return pred, np.median(np.abs(ratio / np.median(ratio) - 1)), np.median(np.abs(ratio - 1))
+
+
+def test_the_wrapper_aligns_pinhole_patches_and_anchors_them_on_the_full_image():
+    from patchwrap.evals.metrics import seam_score
+    from patchwrap.layout_geometry import dominant_patch
+
+    image, z_true = render_scene(SIZE, KITTI_K)
+    kw = dict(constraints=InputConstraints(), patch_size=(288, 448), focal=721.5377)
+    plain, plain_rel, _ = _wrapper_errors(KITTI_K, image, z_true, "none", **kw)
+    aligned, aligned_rel, _ = _wrapper_errors(KITTI_K, image, z_true, "overlap", **kw)
+    anchored, _, anchored_abs = _wrapper_errors(KITTI_K, image, z_true, "anchor", exact_from=1000, **kw)
+    assert plain_rel > 1e-2 and aligned_rel < 1e-3 and anchored_abs < 1e-3
+    assert plain.patch_scales is None and len(aligned.patch_scales.scales) == len(aligned.layout)
+    dominant = dominant_patch(plain.layout)
+    none_seam = seam_score(plain.depth, plain.valid, dominant)
+    aligned_seam = seam_score(aligned.depth, aligned.valid, dominant)
+    assert none_seam > 3 and aligned_seam < 1.5, (none_seam, aligned_seam)
+
+
+@pytest.mark.parametrize("camera", ["fisheye", "panorama"])
+def test_the_wrapper_aligns_fisheye_and_panorama_patches(camera):
+    from patchwrap.cameras import Equirectangular, Fisheye
+
+    cam = (Fisheye(fx=150.0, fy=150.0, cx=255.5, cy=255.5, k1=0.02, width=512, height=512, max_angle=np.deg2rad(95))
+           if camera == "fisheye" else Equirectangular(width=1024, height=512))
+    image, truth = render_scene(cam.image_size, cam, "distance")
+    kw = dict(constraints=InputConstraints(), patch_size=(160, 240))
+    _, plain_rel, _ = _wrapper_errors(cam, image, truth, "none", **kw)
+    _, aligned_rel, _ = _wrapper_errors(cam, image, truth, "overlap", **kw)
+    _, _, anchored_abs = _wrapper_errors(cam, image, truth, "anchor", exact_from=241, **kw)
+    assert plain_rel > 1e-2 and aligned_rel < 2e-3 and anchored_abs < 3e-3, (plain_rel, aligned_rel, anchored_abs)
