@@ -432,6 +432,10 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
                              "0.5 Mpx), a pixel count, or none (no bound)")
     parser.add_argument("--invalid-depth", choices=["raise", "mask"], default="raise",
                         help="non-finite or non-positive model depth: raise an error, or mask those pixels with a warning")
+    parser.add_argument("--align", choices=["none", "overlap", "anchor"], default="none",
+                        help="per-patch scale alignment before the merge: none; overlap (one scale per patch solved "
+                             "where patches overlap, their mean keeping the metric scale); anchor (the same, fixed by "
+                             "one more model call on the whole image)")
     parser.add_argument("--trust-pickle", action="store_true",
                         help="read a .pth/.ckpt checkpoint that holds pickled objects besides tensors (only for a file "
                              "you trust: unpickling runs code)")
@@ -654,7 +658,8 @@ def _wrapper(args: argparse.Namespace) -> PatchWrapper:
     options = dict(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches, focal=args.focal,
                    rows=args.rows, padding=args.padding, rotation=args.rotation, batch_size=args.batch_size,
                    device=args.device, max_patch_pixels=args.max_patch_pixels, invalid_depth=args.invalid_depth,
-                   depth_kind=getattr(args, "depth_kind", None), down=getattr(args, "down", (0.0, 1.0, 0.0)),
+                   align=getattr(args, "align", "none"), depth_kind=getattr(args, "depth_kind", None),
+                   down=getattr(args, "down", (0.0, 1.0, 0.0)),
                    undistort_fov=getattr(args, "undistort_fov", UNDISTORT_FOV_DEG))
     try:  # the options alone (the model's own constraints are checked when the wrapper is built)
         check_layout_options(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches,

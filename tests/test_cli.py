@@ -750,3 +750,15 @@ def test_eval_a_fisheye_manifest_with_warp_full_and_undistort(tmp_path, capsys):
     capsys.readouterr()
     assert main(["eval", str(folder), "--model", ORACLE, "--methods", "warp,fisheye", "--out", str(tmp_path / "e")]) == 2
     assert "--methods must list full, crop, warp and/or undistort, got 'warp,fisheye'" in _one_error_line(capsys)
+
+
+def test_predict_with_alignment(tmp_path, capsys):
+    out = tmp_path / "aligned"
+    code = main(["predict", "--demo", "--model", ORACLE, "--out", str(out), "--patch-size", "240x360", "--focal", "480",
+                 "--align", "overlap"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["images"][0]["abs_rel_vs_exact_depth"]["median"] < 3e-3  # an exact model needs no correction
+    capsys.readouterr()
+    assert main(["predict", "--demo", "--model", ORACLE, "--out", str(tmp_path / "x"), "--align", "seams"]) == 2
+    assert "--align" in capsys.readouterr().err
