@@ -979,6 +979,12 @@ def run_predict(args: argparse.Namespace) -> dict:
                  "patch_centers": [_finite_or_none(p.center) for p in pred.layout.patches]}
         if getattr(pred.layout, "is_ray", False):
             entry["patch_directions"] = [[float(v) for v in p.direction] for p in pred.layout.patches]
+        if pred.patch_scales is not None:
+            sc = pred.patch_scales
+            entry["patch_scales"] = [float(v) for v in sc.scales]
+            entry["overlaps"] = [{"patches": [int(i), int(j)] if j < len(sc.scales) else [int(i), "anchor"],
+                                  "median_abs_log_difference_before": float(b), "after": float(a)}
+                                 for (i, j), b, a in zip(sc.pairs, sc.before, sc.residuals)]
         if truth is not None:
             ok = valid & (truth > 0)
             rel = np.abs(depth[ok] - truth[ok]) / truth[ok]

@@ -758,7 +758,10 @@ def test_predict_with_alignment(tmp_path, capsys):
                  "--align", "overlap"])
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["images"][0]["abs_rel_vs_exact_depth"]["median"] < 3e-3  # an exact model needs no correction
+    entry = summary["images"][0]
+    assert entry["abs_rel_vs_exact_depth"]["median"] < 3e-3  # an exact model needs no correction
+    assert len(entry["patch_scales"]) == len(entry["patch_centers"]) and entry["overlaps"]
+    assert all(abs(s - 1) < 1e-2 for s in entry["patch_scales"])
     capsys.readouterr()
     assert main(["predict", "--demo", "--model", ORACLE, "--out", str(tmp_path / "x"), "--align", "seams"]) == 2
     assert "--align" in capsys.readouterr().err
