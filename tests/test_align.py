@@ -159,3 +159,13 @@ def test_the_wrapper_aligns_fisheye_and_panorama_patches(camera):
     _, aligned_rel, _ = _wrapper_errors(cam, image, truth, "overlap", **kw)
     _, _, anchored_abs = _wrapper_errors(cam, image, truth, "anchor", exact_from=241, **kw)
     assert plain_rel > 1e-2 and aligned_rel < 2e-3 and anchored_abs < 3e-3, (plain_rel, aligned_rel, anchored_abs)
+
+
+def test_crop_patches_align_too():
+    crops = _plan_layout(SIZE, KITTI_K, constraints=InputConstraints(), method="crop", patch_size=(375, 448),
+                         num_patches=4)
+    z_true, exact, scaled, factors = _scaled_oracle(crops, seed=4)
+    aligned = merge_patches(scaled, crops, align="overlap")
+    found = aligned.patch_scales.scales * factors
+    assert np.abs(found / found.mean() - 1).max() < 1e-4  # crops see the same pixels: the ratios are exact
+    assert np.median(_relative(aligned, z_true, True)) < 1e-4
