@@ -11,6 +11,11 @@ What it measures (each section selectable with ``--sections``; 1 torch thread un
   its planner picks (rows as needed to cover the height).
 - ``network``: ``PatchWrapper(ResNet50Depth).predict`` over the model alone on the same patches
   (``evals/bench_overhead.py``'s random-weight timm ResNet-50 + light decoder; KITTI, default warp layout).
+- ``align``: the cost of per-patch scale alignment (issue 14): ``PatchWrapper(ResNet50Depth).predict`` on the
+  KITTI frame's default warp layout with ``align`` none / overlap / anchor, interleaved, and ``align_patches``
+  alone on the depths predict held (without and with the anchor); the overhead as a fraction of predict (goal:
+  overlap <= 5%; anchor adds one model call on the whole image), then the same with the zero-cost model. About
+  45 s on 2 cores.
 - ``sizes``: 375x1242, 1080x1920, 2160x3840, 4320x7680 with 288x448 patches at f' = f = W/2 (90 degrees
   horizontal FOV), rows as needed, zero-cost model: ms per megapixel for warp, crop and MONAI (288x448 roi,
   the crop's grid), the first (cold, planning included) call, and the peak RSS increase of one call, measured
@@ -53,7 +58,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -61,8 +67,8 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-SECTIONS = ("pipeline", "network", "sizes", "planning", "cuda")
-CPU_SECTIONS = ("pipeline", "network", "sizes", "planning")
+SECTIONS = ("pipeline", "network", "align", "sizes", "planning", "cuda")
+CPU_SECTIONS = ("pipeline", "network", "align", "sizes", "planning")
 KITTI_SIZE = (375, 1242)
 PATCH = (288, 448)
 KITTI_CROP_WIDTH = 448
@@ -76,7 +82,7 @@ WARP_ROWS = {(375, 1242): 3}
 QUICK_PATCH = (32, 48)
 QUICK_SIZES = ((64, 160), (96, 240))
 GOALS = {"crop": 1.5, "warp": 3.0, "network": 1.10, "cuda_network": 1.03, "flatness": 1.5,
-         "plan_single_ms": 20.0, "plan_multi_ms": 100.0}
+         "plan_single_ms": 20.0, "plan_multi_ms": 100.0, "align_overlap": 0.05}
 MONAI_MISSING = "MONAI is not installed (pip install -e '.[bench]'): its columns are skipped"
 CHILD_TAG = "BENCH_CHILD_RESULT "
 
@@ -530,6 +536,87 @@ def section_network(args: argparse.Namespace) -> dict[str, Any]:
             "stats": stats, "predict_over_model": ratio}
 
 
+@contextmanager
+def recorded_alignment() -> Iterator[list[tuple[Any, torch.Tensor, Optional[torch.Tensor]]]]:
+    """Within it, every ``align_patches`` call of ``predict`` also records its (geometry, depths, anchor)."""
+    from patchwrap import wrapper as wrapper_module
+
+    calls: list[tuple[Any, torch.Tensor, Optional[torch.Tensor]]] = []
+    original = wrapper_module.align_patches
+
+    def recording(geometry: Any, depths: torch.Tensor, anchor: Optional[torch.Tensor] = None, **kw: Any) -> Any:
+        calls.append((geometry, depths.clone(), None if anchor is None else anchor.clone()))
+        return original(geometry, depths, anchor, **kw)
+
+    wrapper_module.align_patches = recording
+    try:
+        yield calls
+    finally:
+        wrapper_module.align_patches = original
+
+
+def align_runs(model: Callable, img: torch.Tensor, K: np.ndarray, repeats: int
+               ) -> tuple[dict[str, dict[str, float]], dict[str, Any]]:
+    """Interleaved predict timings with align none / overlap / anchor (default warp layout), the alignment step
+    alone (``align_patches`` on the depths predict held, with and without the anchor) and the layout's size."""
+    from patchwrap import PatchWrapper
+    from patchwrap.align import align_patches
+
+    size = tuple(img.shape[-2:])
+    layout = PatchWrapper(model).plan(size, K)
+    batch = batch_for(layout.patch_size)
+    wrappers = {mode: PatchWrapper(model, batch_size=batch, align=mode) for mode in ("none", "overlap", "anchor")}
+    with recorded_alignment() as calls:
+        wrappers["anchor"].predict(img, K)
+    geometry, depths, anchor = calls[-1]
+    fns: dict[str, Callable[[], object]] = {f"predict {m}": (lambda w=w: w.predict(img, K)) for m, w in wrappers.items()}
+    fns["align step"] = lambda: align_patches(geometry, depths)
+    fns["align step (anchor)"] = lambda: align_patches(geometry, depths, anchor)
+    stats = {k: summary(v) for k, v in interleaved(fns, repeats, sync_for(torch.device("cpu"))).items()}
+    scales = wrappers["overlap"].predict(img, K).patch_scales
+    info = {"patches": len(layout), "patch_size": list(layout.patch_size), "batch": batch,
+            "pairs": int(len(scales.pairs)) if scales is not None else 0}
+    return stats, info
+
+
+def align_rows(stats: dict[str, dict[str, float]]) -> tuple[list[list[Any]], dict[str, float]]:
+    """Table rows (ms, IQR, share of predict none) and the overhead fractions over predict with align none."""
+    base = stats["predict none"]["median_ms"]
+    rows = [[name, s["median_ms"], spread(s), s["median_ms"] / base] for name, s in stats.items()]
+    overhead = {"overlap": stats["predict overlap"]["median_ms"] / base - 1.0,
+                "anchor": stats["predict anchor"]["median_ms"] / base - 1.0,
+                "step": stats["align step"]["median_ms"] / base,
+                "step_anchor": stats["align step (anchor)"]["median_ms"] / base}
+    return rows, overhead
+
+
+def section_align(args: argparse.Namespace) -> dict[str, Any]:
+    from .bench_overhead import ResNet50Depth
+
+    torch.manual_seed(0)
+    img, K, source = kitti_image(args.quick)
+    network = ResNet50Depth().eval()
+    out: dict[str, Any] = {"source": source, "goal_overlap": GOALS["align_overlap"]}
+    print("\n## The cost of alignment (CPU)\n")
+    for name, model in (("network", network), ("zero", zero_model)):
+        stats, info = align_runs(model, img, K, args.repeats)
+        rows, overhead = align_rows(stats)
+        label = "ResNet-50 + light decoder (random weights)" if name == "network" else "zero-cost model"
+        print(f"{label}; image: {source}; default warp layout: {info['patches']} x {info['patch_size'][0]}x"
+              f"{info['patch_size'][1]}, batch {info['batch']}, {info['pairs']} overlapping pairs; median of "
+              f"{args.repeats}, interleaved. ``align step``: ``align_patches`` alone on the depths predict held.\n")
+        print(md_table(["variant", "median ms", "IQR ms", "/ predict none"], rows))
+        goal = ""
+        if name == "network":
+            met = "met" if overhead["overlap"] <= GOALS["align_overlap"] else "missed"
+            goal = f" (goal <= {100 * GOALS['align_overlap']:g}%: {met})"
+        print(f"\noverlap adds {100 * overhead['overlap']:.1f}% to predict{goal}; anchor adds "
+              f"{100 * overhead['anchor']:.1f}% (one more model call, on the whole image); the alignment step alone "
+              f"is {100 * overhead['step']:.2f}% of predict ({100 * overhead['step_anchor']:.2f}% with the anchor)\n")
+        out[name] = {**info, "stats": stats, "overhead": overhead}
+    return out
+
+
 def child_command(size: tuple[int, int], variant: str, args: argparse.Namespace) -> list[str]:
     spec = {"size": list(size), "variant": variant, "quick": bool(args.quick), "threads": args.threads}
     return [sys.executable, "-m", "patchwrap.evals.bench", "--child", json.dumps(spec)]
@@ -932,6 +1019,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                             "goals": GOALS, "monai_missing": swi is None, "sections": {}}
     runners: dict[str, Callable[[], dict[str, Any]]] = {
         "pipeline": lambda: section_pipeline(args, swi), "network": lambda: section_network(args),
+        "align": lambda: section_align(args),
         "sizes": lambda: section_sizes(args, swi), "planning": lambda: section_planning(args),
         "cuda": lambda: section_cuda(args, swi)}
     for name in args.section_list:

@@ -34,7 +34,7 @@ from .metrics import scored_pixels
 __all__ = ["Figure", "Panel", "PALETTE", "HATCH_BACKGROUND", "HATCH_STRIPE", "ERROR_MAX", "LEGEND", "LEGEND_ANY_CAMERA",
            "patch_outlines",
            "patch_colors", "hatch", "depth_ticks", "eval_figure", "render_predict", "predict_figure",
-           "figure_filename", "safe_name"]
+           "figure_filename", "safe_name", "align_figure", "seam_mask", "RATIO_MAX"]
 
 #: grey hatching: where there is no prediction / no ground truth (distinct from far, which is dark)
 HATCH_BACKGROUND = (208, 208, 208)
@@ -65,6 +65,8 @@ LEGEND_ANY_CAMERA = (
     "Layout: each patch's border in the image (curved: the",
     "  lens bends straight lines), own colour, numbered.",
 )
+#: |log-ratio| at and above which the alignment panel saturates (about a 15% change)
+RATIO_MAX = 0.15
 #: panels of images narrower than this are enlarged by an integer factor (nearest), so titles and bars stay legible
 MIN_PANEL_WIDTH = 320
 #: what the depth of each kind is called in titles and on the colour bar
@@ -568,3 +570,123 @@ def predict_figure(rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray, layout
     """``<image>_color.png`` of ``patchwrap predict``: (H', W', 3) uint8 RGB (see ``render_predict``; ``rgb``, the
     input image, is not drawn: the map is the depth alone, so its colours read against the bar)."""
     return render_predict(rgb, depth, valid, layout, title=title, depth_kind=depth_kind).image
+
+
+def seam_mask(dominant: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels where the dominant patch (``patchwrap.layout_geometry.dominant_patch``) differs from the
+    pixel to the right or below, both seen by some patch: the seams of a merge."""
+    d = np.asarray(dominant)
+    out = np.zeros(d.shape, bool)
+    right = (d[:, 1:] != d[:, :-1]) & (d[:, 1:] >= 0) & (d[:, :-1] >= 0)
+    down = (d[1:] != d[:-1]) & (d[1:] >= 0) & (d[:-1] >= 0)
+    out[:, :-1] |= right
+    out[:-1] |= down
+    return out
+
+
+def _diverging(values: np.ndarray, limit: float) -> np.ndarray:
+    """(H, W) -> RGB uint8: blue (-limit or less) through white (0) to red (+limit or more)."""
+    t = np.clip(values / limit, -1.0, 1.0)[..., None]
+    white, blue, red = np.array([255.0, 255, 255]), np.array([33.0, 102, 172]), np.array([178.0, 24, 43])
+    rgb = np.where(t < 0, white + (blue - white) * -t, white + (red - white) * t)
+    return rgb.astype(np.uint8)
+
+
+def _ratio_bar(width: int, px: float, limit: float) -> tuple[np.ndarray, str, tuple[int, int, int, int]]:
+    """The log-ratio panel's colour bar, ticked as percent changes of depth."""
+    bw, bh = int(width * 0.8), max(8, int(px))
+    x0, y0 = (width - bw) // 2, int(px * 0.4)
+    block = np.full((int(y0 + bh + px * 3.3), width, 3), 255, np.uint8)
+    ramp = np.linspace(-limit, limit, bw)[None].repeat(bh, 0)
+    block[y0:y0 + bh, x0:x0 + bw] = _diverging(ramp, limit)
+    cv2.rectangle(block, (x0 - 1, y0 - 1), (x0 + bw, y0 + bh), _BLACK, 1)
+    for v in np.linspace(-limit, limit, 5):
+        x = int(round((v + limit) / (2 * limit) * (bw - 1)))
+        text = f"{100 * (np.exp(v) - 1):+.0f}%"
+        cv2.line(block, (x0 + x, y0 + bh), (x0 + x, y0 + bh + int(px * 0.3)), _BLACK, max(1, _thick(px) - 1))
+        tw = _text_width(text, px * 0.85)
+        _put(block, text, (int(np.clip(x0 + x - tw / 2, 0, width - tw)), y0 + bh + int(px * 1.35)), px * 0.85)
+    label = "depth change by the alignment: aligned / unaligned - 1 (red = deeper)"
+    text, size = _fit(label, px * 0.9, width - 4)
+    _put(block, text, ((width - _text_width(text, size)) // 2, y0 + bh + int(px * 2.7)), size)
+    return block, label, (x0, y0, bw, bh)
+
+
+def _mark_seams(img: np.ndarray, seams: np.ndarray, color: tuple[int, int, int], *, full: bool) -> np.ndarray:
+    """Seam pixels shown on a panel: dotted along their whole length (``full``), else only as short ticks at the
+    panel's top and bottom edges, so that the depth at the seam itself stays visible."""
+    out = img.copy()
+    h, w = seams.shape
+    if full:
+        yy, xx = np.mgrid[:h, :w]
+        dots = seams & ((yy + xx) // 3 % 3 == 0)
+        out[dots] = color
+        return out
+    tick = max(8, h // 12)
+    for x in np.flatnonzero(seams.any(axis=0)):
+        rows = np.flatnonzero(seams[:, x])
+        for ys in (slice(max(0, rows[0] - tick), rows[0]), slice(rows[-1] + 1, rows[-1] + 1 + tick)):
+            out[ys, max(0, x - 2):x + 3] = color
+    return out
+
+
+def align_figure(rgb: np.ndarray, before: Any, after: Any, dominant: np.ndarray, *, seam_before: float,
+                 seam_after: float, seam_gt: Optional[float] = None, name: str = "", note: str = "",
+                 align: str = "overlap") -> Figure:
+    """The same frame merged without and with per-patch scale alignment: a 2 x 2 grid of the image with the patch
+    layout, the log-ratio of the two merges (where alignment moved the depth, on a diverging colour map in percent),
+    and the two depth maps on one colour scale (bars in metres), the seam metric (``seam_before`` / ``seam_after``,
+    ``seam_gt`` the ground truth's) in their titles. ``before`` / ``after``: objects with ``depth``, ``valid`` and
+    ``layout`` (a ``DepthPrediction``); ``dominant`` (H, W) the layout's dominant patch (where the seams are:
+    ticks at the depth panels' edges, dotted over the log-ratio); ``note`` ends the figure's title."""
+    d0, v0 = np.asarray(before.depth, np.float32), np.asarray(before.valid, bool)
+    d1, v1 = np.asarray(after.depth, np.float32), np.asarray(after.valid, bool)
+    h0, w0 = d0.shape
+    sc = _enlarge_factor(w0)
+    w = w0 * sc
+    px = _font(w)
+    seams = _up(seam_mask(dominant), sc)
+    inv_range = inverse_depth_range(d0, v0) or (1 / 80.0, 1.0)
+    depth_bar, depth_label, depth_box = _bar(w, px, "depth", inv_range)
+    both = v0 & v1
+    ratio = np.zeros_like(d0)
+    ratio[both] = np.log(np.maximum(d1[both], 1e-6) / np.maximum(d0[both], 1e-6))
+    ratio_bar, ratio_label, ratio_box = _ratio_bar(w, px, RATIO_MAX)
+    below = max(depth_bar.shape[0], ratio_bar.shape[0])
+    gt_text = "" if seam_gt is None else f"; ground truth {seam_gt:.2f}"
+    lay, colors = _layout_image(_up(rgb, sc), before.layout, px, scale=sc)
+    n = len(colors)
+    lay_title = f"image ({name}): its {n} {before.layout.method} patches, outlined and numbered"
+    changed = float(np.median(np.abs(ratio[both]))) if both.any() else float("nan")
+    ratio_img = hatch(_mark_seams(_up(_diverging(ratio, RATIO_MAX), sc), seams, (0, 0, 0), full=True), ~_up(both, sc))
+    ratio_title = f"log-ratio aligned / unaligned (median |change| {100 * changed:.1f}%); dotted = seams"
+    seam_color = (0, 200, 255)
+    none_img = _mark_seams(_depth_image(d0, v0, inv_range, scale=sc), seams, seam_color, full=False)
+    align_img = _mark_seams(_depth_image(d1, v1, inv_range, scale=sc), seams, seam_color, full=False)
+    none_title = f"without alignment (align='none'): seam {seam_before:.2f}{gt_text}"
+    align_title = f"with alignment (align='{align}'): seam {seam_after:.2f}{gt_text}"
+    note_block = _legend(w, below, px * 0.9, ["Seam metric: log-depth jump across the seams over the steps",
+                                              "beside them; ~1 = no rougher than the scene; lower is better."])
+    specs = [[(none_img, none_title, depth_bar, "depth", "none", depth_box, depth_label),
+              (align_img, align_title, depth_bar, "depth", align, depth_box, depth_label)],
+             [(lay, lay_title, note_block, "layout", None, None, None),
+              (ratio_img, ratio_title, ratio_bar, "ratio", None, ratio_box, ratio_label)]]
+    lines = max(len(_title_lines(t, px, w - 8)) for row in specs for _, t, *_ in row)
+    strip = _strip(px, lines)
+    cells = [[_cell(img, t, px, under, below, lines) for img, t, under, *_ in row] for row in specs]
+    gap = max(4, px // 2)
+    grid, origins = _grid(cells, gap)
+    title = f"per-patch scale alignment, frame {name}: seam {seam_before:.2f} -> {seam_after:.2f}" + \
+        (f" ({note})" if note else "")
+    head = int(px * 2.4)
+    image = np.full((grid.shape[0] + head, grid.shape[1], 3), 255, np.uint8)
+    _put(image, title, (gap + 4, int(head * 0.75)), px * 1.3, width=grid.shape[1] - 2 * gap)
+    image[head:] = grid
+    panels = []
+    for row, row_origin in zip(specs, origins):
+        for (_, t, _, kind, method, bar_box, bar_label), (x, y) in zip(row, row_origin):
+            y += head
+            bar = None if bar_box is None else (x + bar_box[0], y + strip + h0 * sc + bar_box[1], bar_box[2], bar_box[3])
+            panels.append(Panel(t, kind, (x, y + strip, w, h0 * sc), bar, bar_label, tuple(colors) if kind == "layout"
+                                else (), method, sc))
+    return Figure(image, title, panels)

@@ -5,7 +5,8 @@ their estimates differs by their scale error (plus noise). One offset s_i per pa
 log-differences over every shared pixel is a weighted least-squares problem on the overlap graph: its normal
 equations are a graph Laplacian of N unknowns, solved in closed form. It keeps metric scale: the gauge is the
 patches' own mean (weighted by their valid pixels, per connected component of the graph), or an anchor, a
-full-image estimate with offset 0, joined to every patch it overlaps.
+full-image estimate that moves each component as a whole to its scale (the median over the component's pixels),
+so the anchor sets the global scale and joins the components without pulling patches apart.
 
 Robustness: the pairwise offsets start from the median of the log-ratios, then a few iterations reweight every
 sample with Cauchy weights 1 / (1 + (e / c)^2) on its residual e, c = max(``ROBUST_LOG``, 2.5 x the pair's robust
@@ -26,7 +27,8 @@ import torch
 
 from .layout_geometry import MergeGeometry
 
-__all__ = ["Align", "ALIGN_MODES", "PatchScales", "overlap_log_ratios", "solve_patch_scales", "align_patches"]
+__all__ = ["Align", "ALIGN_MODES", "PatchScales", "overlap_log_ratios", "anchor_log_ratios", "solve_patch_scales",
+           "anchor_offsets", "align_patches"]
 
 Align = Literal["none", "overlap", "anchor"]
 ALIGN_MODES = ("none", "overlap", "anchor")
@@ -77,11 +79,10 @@ def _intersect(a: tuple[slice, slice], b: tuple[slice, slice], stride: int) -> O
     return slice(r0, r1, stride), slice(c0, c1, stride)
 
 
-def overlap_log_ratios(geometry: MergeGeometry, depths: torch.Tensor, anchor: Optional[torch.Tensor] = None, *,
-                       stride: int = 2) -> tuple[list[tuple[int, int]], list[torch.Tensor]]:
+def overlap_log_ratios(geometry: MergeGeometry, depths: torch.Tensor, *, stride: int = 2
+                       ) -> tuple[list[tuple[int, int]], list[torch.Tensor]]:
     """Per overlapping pair (i, j), the log-ratios log z_j - log z_i at every ``stride``-th shared source pixel where
-    both predict (float64). With ``anchor`` (H, W) depth in the merge's kind (0 where unknown), pairs (i, N) hold
-    log anchor - log z_i over patch i's pixels."""
+    both predict (float64); pairs with fewer than ``MIN_SAMPLES`` are left out."""
     n = len(geometry.footprints)
     pairs: list[tuple[int, int]] = []
     ratios: list[torch.Tensor] = []
@@ -101,15 +102,26 @@ def overlap_log_ratios(geometry: MergeGeometry, depths: torch.Tensor, anchor: Op
             if int(both.sum()) >= MIN_SAMPLES:
                 pairs.append((i, j))
                 ratios.append((lj - li)[both].double())
-        if anchor is not None:
-            box = (slice(boxes[i][0].start, boxes[i][0].stop, stride), slice(boxes[i][1].start, boxes[i][1].stop, stride))
-            li, oki = _estimates(geometry, depths, i, box)
-            a = anchor[box]
-            ok = oki & (a > 0)
-            if int(ok.sum()) >= MIN_SAMPLES:
-                pairs.append((i, n))
-                ratios.append((torch.log(torch.where(ok, a, torch.ones_like(a))) - li)[ok].double())
     return pairs, ratios
+
+
+def anchor_log_ratios(geometry: MergeGeometry, depths: torch.Tensor, anchor: torch.Tensor, *, stride: int = 2
+                      ) -> tuple[list[int], list[torch.Tensor]]:
+    """Per patch i that meets the ``anchor`` (H, W) depth (0 where unknown), log anchor - log z_i at every
+    ``stride``-th pixel of its box where both are known (float64)."""
+    patches: list[int] = []
+    ratios: list[torch.Tensor] = []
+    for i, fp in enumerate(geometry.footprints):
+        if fp is None:
+            continue
+        box = (slice(fp.box[0].start, fp.box[0].stop, stride), slice(fp.box[1].start, fp.box[1].stop, stride))
+        li, oki = _estimates(geometry, depths, i, box)
+        a = anchor[box]
+        ok = oki & (a > 0)
+        if int(ok.sum()) >= MIN_SAMPLES:
+            patches.append(i)
+            ratios.append((torch.log(torch.where(ok, a, torch.ones_like(a))) - li)[ok].double())
+    return patches, ratios
 
 
 def _components(n: int, pairs: list[tuple[int, int]]) -> np.ndarray:
@@ -130,17 +142,16 @@ def _components(n: int, pairs: list[tuple[int, int]]) -> np.ndarray:
 def solve_patch_scales(n: int, pairs: list[tuple[int, int]], ratios: list[torch.Tensor], counts: np.ndarray, *,
                        iterations: int = ITERATIONS, robust: float = ROBUST_LOG
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Log-offsets s (n,) with s_i - s_j ~ log z_j - log z_i on every pair; an index n in ``pairs`` is the anchor
-    (offset 0). Returns (s, median |residual| per pair after, before). ``counts`` (n,): valid pixels per patch, the
-    weights of the gauge (weighted mean 0 per connected component without the anchor)."""
+    """Log-offsets s (n,) with s_i - s_j ~ log z_j - log z_i on every pair, the valid-pixel-weighted mean of s 0 per
+    connected component (``counts`` (n,): valid pixels per patch). Returns (s, median |residual| per pair after,
+    before)."""
     if not pairs:
         return np.zeros(n), np.zeros(0), np.zeros(0)
-    nodes = n + 1
     before = np.array([float(r.abs().median()) for r in ratios])
     target = np.array([float(r.median()) for r in ratios])
     weight = np.array([float(r.numel()) for r in ratios])
-    s = np.zeros(nodes)
-    labels = _components(nodes, pairs)
+    s = np.zeros(n)
+    labels = _components(n, pairs)
     for it in range(iterations + 1):
         if it > 0:
             for k, ((i, j), r) in enumerate(zip(pairs, ratios)):
@@ -149,8 +160,8 @@ def solve_patch_scales(n: int, pairs: list[tuple[int, int]], ratios: list[torch.
                 w = 1.0 / (1.0 + (e / c) ** 2)
                 weight[k] = float(w.sum())
                 target[k] = float((w * r).sum()) / weight[k]
-        L = np.zeros((nodes, nodes))
-        b = np.zeros(nodes)
+        L = np.zeros((n, n))
+        b = np.zeros(n)
         for (i, j), w, d in zip(pairs, weight, target):
             L[i, i] += w
             L[j, j] += w
@@ -158,28 +169,46 @@ def solve_patch_scales(n: int, pairs: list[tuple[int, int]], ratios: list[torch.
             L[j, i] -= w
             b[i] += w * d
             b[j] -= w * d
-        # the anchor's offset is 0; every other component is fixed by its weighted mean
-        free = np.arange(n)
-        s = np.zeros(nodes)
-        s[free] = np.linalg.lstsq(L[np.ix_(free, free)], b[free], rcond=None)[0]
-        for label in np.unique(labels[free]):
-            members = free[labels[free] == label]
-            if labels[n] == label:
-                continue
+        s = np.linalg.lstsq(L, b, rcond=None)[0]
+        for label in np.unique(labels):
+            members = np.flatnonzero(labels == label)
             c = np.maximum(counts[members], 1e-12)
             s[members] -= float((c * s[members]).sum() / c.sum())
     after = np.array([float((r - (s[i] - s[j])).abs().median()) for (i, j), r in zip(pairs, ratios)])
-    return s[:n], after, before
+    return s, after, before
+
+
+def anchor_offsets(n: int, pairs: list[tuple[int, int]], s: np.ndarray, patches: list[int],
+                   ratios: list[torch.Tensor]) -> np.ndarray:
+    """The offsets ``s`` with each connected component of the overlap graph moved as a whole to the anchor: by the
+    median over all its anchor samples (one per pixel) of log anchor - (log z_i + s_i). Within a component the
+    patches keep their relative offsets, so a biased full-image pass cannot bring seams back; a component (or lone
+    patch) the anchor does not meet keeps its own mean."""
+    out = s.copy()
+    labels = _components(n, pairs)
+    for label in np.unique(labels):
+        members = set(np.flatnonzero(labels == label).tolist())
+        samples = [r - s[i] for i, r in zip(patches, ratios) if i in members]
+        if samples:
+            out[list(members)] += float(torch.cat(samples).median())
+    return out
 
 
 def align_patches(geometry: MergeGeometry, depths: torch.Tensor, anchor: Optional[torch.Tensor] = None, *,
                   stride: int = 2) -> tuple[torch.Tensor, PatchScales]:
     """``depths`` (N, h, w) (clean: 0 where not predicted) multiplied per patch by the solved scale, and the
-    ``PatchScales`` found; with ``anchor`` (H, W) the global scale follows it."""
+    ``PatchScales`` found; with ``anchor`` (H, W) each connected group of patches takes the anchor's scale."""
     n = len(geometry.footprints)
-    pairs, ratios = overlap_log_ratios(geometry, depths, anchor, stride=stride)
+    pairs, ratios = overlap_log_ratios(geometry, depths, stride=stride)
     counts = np.array([float((d > 0).sum()) for d in depths])
     s, after, before = solve_patch_scales(n, pairs, ratios, counts)
+    report_pairs = list(pairs)
+    if anchor is not None:
+        patches, anchor_ratios = anchor_log_ratios(geometry, depths, anchor, stride=stride)
+        s = anchor_offsets(n, pairs, s, patches, anchor_ratios)
+        report_pairs += [(i, n) for i in patches]
+        before = np.concatenate([before, [float(r.abs().median()) for r in anchor_ratios]])
+        after = np.concatenate([after, [float((r - s[i]).abs().median()) for i, r in zip(patches, anchor_ratios)]])
     scales = np.exp(s)
     factor = torch.as_tensor(scales, dtype=depths.dtype, device=depths.device).view(-1, 1, 1)
-    return depths * factor, PatchScales(scales, np.array(pairs, dtype=np.int64).reshape(-1, 2), after, before)
+    return depths * factor, PatchScales(scales, np.array(report_pairs, dtype=np.int64).reshape(-1, 2), after, before)

@@ -169,3 +169,16 @@ def test_crop_patches_align_too():
     found = aligned.patch_scales.scales * factors
     assert np.abs(found / found.mean() - 1).max() < 1e-4  # crops see the same pixels: the ratios are exact
     assert np.median(_relative(aligned, z_true, True)) < 1e-4
+
+
+def test_a_biased_anchor_sets_the_global_scale_without_pulling_patches_apart():
+    layout = _layout()
+    z_true, _, scaled, _ = _scaled_oracle(layout, seed=5)
+    tilt = torch.linspace(0.8, 1.3, SIZE[1]).view(1, -1)  # a full-image pass that is 30% off across the frame
+    overlap = merge_patches(scaled, layout, align="overlap").patch_scales
+    anchored = merge_patches(scaled, layout, align="anchor", anchor=z_true * tilt).patch_scales
+    relative = anchored.scales / overlap.scales
+    assert np.abs(relative / relative[0] - 1).max() < 1e-9  # one factor for the whole connected layout
+    assert abs(relative[0] - 1) > 1e-3  # and the anchor moved it
+    n = len(layout)
+    assert (anchored.pairs[-n:, 1] == n).all() and len(anchored.residuals) == len(anchored.before)

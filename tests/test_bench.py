@@ -40,14 +40,14 @@ def _check_stats(stats: dict, variants) -> None:
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    assert bench.main(["--quick", "--sections", "pipeline,planning,sizes", "--out", str(out)]) == 0
+    assert bench.main(["--quick", "--sections", "pipeline,align,planning,sizes", "--out", str(out)]) == 0
     return out, json.loads(out.read_text())
 
 
 def test_quick_run_writes_json(quick_run, capsys):
     out, data = quick_run
     assert not list(out.parent.glob("*.tmp")), "the temporary file was replaced, not left behind"
-    assert set(data["sections"]) == {"pipeline", "planning", "sizes"}
+    assert set(data["sections"]) == {"pipeline", "align", "planning", "sizes"}
     machine = data["machine"]
     for key in ("platform", "cpu", "cores", "torch", "torch_threads", "load_start", "load_end"):
         assert key in machine
@@ -76,6 +76,14 @@ def test_quick_run_writes_json(quick_run, capsys):
         assert res["rows"] >= 1
     assert sizes["results"][0]["memory"] == {}  # --quick skips the peak-RSS children (test_child_measures_memory)
     assert _finite_positive(sizes["flatness"]["warp"])
+
+    align = data["sections"]["align"]
+    for model in ("network", "zero"):
+        stats = align[model]["stats"]
+        for variant in ("predict none", "predict overlap", "predict anchor", "align step", "align step (anchor)"):
+            assert _finite_positive(stats[variant]["median_ms"]), (model, variant)
+        assert set(align[model]["overhead"]) == {"overlap", "anchor", "step", "step_anchor"}
+        assert align[model]["pairs"] >= 1
 
     planning = data["sections"]["planning"]["cases"]
     assert len(planning) >= 2

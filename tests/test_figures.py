@@ -228,3 +228,36 @@ def test_outlines_are_cut_where_they_cross_a_panorama_seam():
     assert len(_split_at_jumps(whole - [100, 0], (100, 210))) == 1  # away from the seam: one closed outline
     quad = np.array([[0.0, 0.0], [200.0, 0.0], [200.0, 90.0], [0.0, 90.0]])
     assert len(_split_at_jumps(quad, (100, 210))) == 1
+
+
+def test_align_figure_titles_the_seams_and_shares_one_depth_scale(scene):
+    from patchwrap.evals.figures import align_figure, seam_mask
+
+    rgb, gt, preds = scene
+    warp = preds["warp"]
+    after = SimpleNamespace(depth=np.asarray(warp.depth) * 1.1, valid=np.asarray(warp.valid), layout=warp.layout)
+    dominant = np.zeros(gt.shape, int)
+    dominant[:, gt.shape[1] // 2:] = 1
+    assert seam_mask(dominant).sum() == gt.shape[0]
+    fig = align_figure(rgb, warp, after, dominant, seam_before=3.21, seam_after=0.98, seam_gt=1.01, name="f")
+    depth_none, depth_aligned = fig.panel("depth", "none"), fig.panel("depth", "overlap")
+    assert "seam 3.21" in depth_none.title and "seam 0.98" in depth_aligned.title and "1.01" in depth_none.title
+    assert depth_none.colorbar_label.startswith("depth [m]") and depth_aligned.colorbar is not None
+    ratio = fig.panel("ratio")
+    assert ratio.colorbar is not None and "aligned / unaligned" in ratio.title
+    assert [c for c in PALETTE if c in colours(fig.crop(fig.panel("layout")))] == \
+        list(PALETTE[:len(warp.layout.patches)])
+
+
+def test_align_demo_writes_a_png_of_the_figure(tmp_path):
+    import cv2
+
+    from patchwrap.evals.align_demo import align_demo
+
+    out = tmp_path / "align.png"
+    fig = align_demo(str(out), source="oracle", shrink=0.5)
+    assert out.stat().st_size > 10_000
+    written = cv2.imread(str(out))
+    h, w = fig.image.shape[:2]
+    assert written.shape == (round(h * 0.5), round(w * 0.5), 3)
+    assert "seam" in fig.panel("depth", "none").title and fig.title.startswith("per-patch scale alignment")
