@@ -459,9 +459,10 @@ def _coverage(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], met
 
 
 def _seam_summary(rows: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
-    """Per method the mean seam metric over the images that have one (``prediction``), and over the images with
+    """Per method the median seam metric over the images that have one (``prediction``), and over the images with
     dense ground truth that of the ground truth with the same seams (``ground_truth``, the reference); None
-    where no image has it. Rows of earlier versions without seams count as images without."""
+    where no image has it. A median: one frame whose ground truth is flat across a seam can score in the hundreds.
+    Rows of earlier versions without seams count as images without."""
     seams = [r["seam"] for r in rows if isinstance(r.get("seam"), Mapping)]
     dense = sum(bool(s["dense"]) for s in seams)
     out: dict[str, Any] = {"dense_images": dense, "sparse_images": len(seams) - dense,
@@ -471,8 +472,8 @@ def _seam_summary(rows: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> 
         per = [s["methods"][m] for s in seams if m in s["methods"]]
         pred = [v["prediction"] for v in per if v["prediction"] is not None]
         ref = [v["ground_truth"] for v in per if v["ground_truth"] is not None]
-        out["methods"][m] = {"prediction": float(np.mean(pred)) if pred else None, "images": len(pred),
-                             "ground_truth": float(np.mean(ref)) if ref else None, "reference_images": len(ref)}
+        out["methods"][m] = {"prediction": float(np.median(pred)) if pred else None, "images": len(pred),
+                             "ground_truth": float(np.median(ref)) if ref else None, "reference_images": len(ref)}
     return out
 
 
