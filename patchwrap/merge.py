@@ -189,7 +189,7 @@ def merge_patches(
     Patch pixels with depth <= 0 or non-finite are not merged. ``weight``: ``"gaussian"`` (eq. 14,
     centred on K_patch's principal point), ``"uniform"`` or a callable ``(u, v, h, w) -> log-weight``
     on continuous patch coordinates. ``confidence`` (N, h, w) >= 0 multiplies the weights. The geometry
-    (``layout_geometry.merge_geometry``) is cached per layout unless ``cache=False``; the pass itself keeps four
+    (``layout_geometry.merge_geometry``) is cached per layout unless ``cache=False``; the pass itself keeps three
     (H, W) maps whatever N. Accumulates in float32 at least, whatever the input dtype.
 
     ``align``: ``"none"``; ``"overlap"``, one scale per patch solved on the overlaps (``patchwrap.align``), the

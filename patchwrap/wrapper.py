@@ -596,9 +596,14 @@ class PatchWrapper:
             anchor_settings = settings.model_copy(update={"method": method, "patch_size": None, "num_patches": None,
                                                           "focal": None, "rows": 1, "padding": None})
             camera = lay.camera if lay.camera is not None else lay.K
-            anchor_layout = _plan_layout(lay.image_size, camera, constraints=constraints, method=method,
-                                         max_patch_pixels=anchor_settings.max_patch_pixels, down=settings.down,
-                                         undistort_fov=settings.undistort_fov)
+            exact, arrays = camera_cache_key(camera) if isinstance(camera, Camera) else (("K",), (camera,))
+
+            def build(size=lay.image_size, camera=camera, method=method) -> PatchLayout:
+                return _plan_layout(size, camera, constraints=constraints, method=method,
+                                    max_patch_pixels=settings.max_patch_pixels, down=settings.down,
+                                    undistort_fov=settings.undistort_fov)
+
+            anchor_layout = self._layouts.get((lay.image_size, constraints, exact, "anchor", method), arrays, build)
             (merged,) = predict_patches(self._call, [images[b]], [anchor_layout], constraints=constraints,
                                         settings=anchor_settings, device=self.device, on_masked=on_masked,
                                         depth_kind=kind)
