@@ -315,7 +315,8 @@ def _timeless(text: str) -> Any:
     """JSON (or JSON lines) without the keys that hold times or dates."""
     def strip(v: Any) -> Any:
         if isinstance(v, dict):
-            return {k: strip(x) for k, x in v.items() if "second" not in k.lower() and k.lower() not in ("date", "time", "elapsed")}
+            return {k: strip(x) for k, x in v.items()
+                    if "second" not in k.lower() and k.lower() not in ("date", "time", "elapsed")}
         if isinstance(v, list):
             return [strip(x) for x in v]
         return v
