@@ -2,7 +2,7 @@
 
 Each adapter wraps the user's own model object (built from the family's code, weights from a
 local file), exposes its ``InputConstraints`` and converts inputs and outputs to the core
-contract. They are registered by name (``patchwrap.registry``); third-party adapters arrive
+contract. They are registered by name (``patchwrap.model.registry``); third-party adapters arrive
 through the ``patchwrap.adapters`` entry-point group.
 """
 

@@ -7,7 +7,7 @@ from typing import Any, Optional
 
 import torch
 
-from patchwrap.adapter import model_device, model_dtype
+from patchwrap.model.adapter import model_device, model_dtype
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "check_focal", "normalised", "depth_map"]
 

@@ -1,6 +1,6 @@
 """The adapter contract, where the family adapters import it: ``DepthAdapter`` and ``TrainOutput``
-live in the core (``patchwrap.adapter``), which depends on nothing above it."""
+live in the core (``patchwrap.model.adapter``), which depends on nothing above it."""
 
-from patchwrap.adapter import DepthAdapter, TrainOutput
+from patchwrap.model.adapter import DepthAdapter, TrainOutput
 
 __all__ = ["DepthAdapter", "TrainOutput"]

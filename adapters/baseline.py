@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from patchwrap.constraints import InputConstraints
-from patchwrap.registry import register_adapter
+from patchwrap.model.constraints import InputConstraints
+from patchwrap.model.registry import register_adapter
 
 from ._common import IMAGENET_MEAN, IMAGENET_STD, check_focal, depth_map, normalised
 from .base import DepthAdapter, TrainOutput

@@ -32,8 +32,8 @@ from typing import Any, ClassVar, Literal, Optional
 
 import torch
 
-from patchwrap.constraints import InputConstraints
-from patchwrap.registry import register_adapter
+from patchwrap.model.constraints import InputConstraints
+from patchwrap.model.registry import register_adapter
 
 from ._common import check_focal, depth_map, normalised
 from .base import DepthAdapter, TrainOutput

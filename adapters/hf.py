@@ -59,10 +59,10 @@ from typing import Any, Literal, Optional, Union
 
 import torch
 
-from patchwrap.adapter import model_device, model_dtype
-from patchwrap.checkpoint import looks_like_hub_name
-from patchwrap.constraints import InputConstraints
-from patchwrap.registry import register_adapter
+from patchwrap.model.adapter import model_device, model_dtype
+from patchwrap.model.checkpoint import looks_like_hub_name
+from patchwrap.model.constraints import InputConstraints
+from patchwrap.model.registry import register_adapter
 
 from ._common import IMAGENET_MEAN, IMAGENET_STD
 from .base import DepthAdapter, TrainOutput

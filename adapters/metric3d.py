@@ -35,7 +35,7 @@ breaks CPU runs: uninstall it for CPU use (nothing an adapter can change).
 
 Depth rescaling: ``forward`` and ``forward_train`` both return **canonical-space** depth; the core multiplies
 it by f_in / ``constraints.canonical_focal`` exactly once, at inference (``PatchWrapper``) and in training
-(``patchwrap.finetune.TrainForward``) alike (``patchwrap.model_input``), so the constraints must keep
+(``patchwrap.finetune.TrainForward``) alike (``patchwrap.model.model_input``), so the constraints must keep
 ``canonical_focal``.
 """
 
@@ -48,9 +48,9 @@ from typing import Any, Literal, Optional
 
 import torch
 
-from patchwrap.adapter import model_device
-from patchwrap.constraints import InputConstraints
-from patchwrap.registry import register_adapter
+from patchwrap.model.adapter import model_device
+from patchwrap.model.constraints import InputConstraints
+from patchwrap.model.registry import register_adapter
 
 from .base import DepthAdapter, TrainOutput
 

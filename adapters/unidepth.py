@@ -67,9 +67,9 @@ from typing import Any, Literal, Optional
 
 import torch
 
-from patchwrap.adapter import model_device
-from patchwrap.constraints import InputConstraints
-from patchwrap.registry import register_adapter
+from patchwrap.model.adapter import model_device
+from patchwrap.model.constraints import InputConstraints
+from patchwrap.model.registry import register_adapter
 
 from ._common import IMAGENET_MEAN, IMAGENET_STD  # UniDepth's normalisation (unidepth.utils.constants)
 from .base import DepthAdapter, TrainOutput

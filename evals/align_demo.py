@@ -37,8 +37,8 @@ def _oracle_pair(align: str, seed: int = 0) -> tuple[np.ndarray, Any, Any, Optio
     import torch
 
     from patchwrap import InputConstraints, extract_patches
-    from patchwrap.layout import _plan_layout
-    from patchwrap.merge import merge_patches
+    from patchwrap.merging.merge import merge_patches
+    from patchwrap.planning.layout import _plan_layout
     from patchwrap.synthetic import DistanceOracle, render_scene
 
     size = (375, 1242)
@@ -60,7 +60,7 @@ def align_demo(out: str, *, source: str = "world", align: str = "overlap", seed_
                shrink: float = 1.0) -> Figure:
     """Draw ``align_figure`` for a ``source`` frame ("world": the bundled model; "oracle": the analytic oracle
     with a per-patch scale error) and write it to ``out`` (PNG or JPEG by its suffix), ``shrink`` times its size."""
-    from patchwrap.layout_geometry import dominant_patch
+    from patchwrap.merging.geometry import dominant_patch
 
     from .metrics import seam_score
 

@@ -21,7 +21,7 @@ What it measures (each section selectable with ``--sections``; 1 torch thread un
   the crop's grid), the first (cold, planning included) call, and the peak RSS increase of one call, measured
   in a fresh child process per (size, variant) (``--child``).
 - ``planning``: ms per uncached plan (a new K / camera per repeat, focal perturbed by 1e-6 relative, planner
-  memo ``patchwrap.layout._INTERVALS`` cleared): default pinhole (KITTI K), UniDepth- and Metric3D-like
+  memo ``patchwrap.planning.layout._INTERVALS`` cleared): default pinhole (KITTI K), UniDepth- and Metric3D-like
   constraints (their adapters' defaults), two rows, fisheyes (Kannala-Brandt 190 deg, KITTI-360 MEI) and a
   full equirectangular panorama.
 - ``cuda`` (only with a GPU): predict over the model alone for a ViT-S-sized model (timm
@@ -289,7 +289,8 @@ def grid_case(size: tuple[int, int], quick: bool) -> Case:
 
 def clear_planner_memo() -> None:
     """Forget what a first call would not know: the planner's interval memo and the per-layout geometry."""
-    from patchwrap import layout, layout_geometry
+    from patchwrap.planning import layout
+    from patchwrap.sampling import geometry as layout_geometry
 
     memo = getattr(layout, "_INTERVALS", None)
     if memo is not None and hasattr(memo, "clear"):
@@ -560,7 +561,7 @@ def align_runs(model: Callable, img: torch.Tensor, K: np.ndarray, repeats: int
     """Interleaved predict timings with align none / overlap / anchor (default warp layout), the alignment step
     alone (``align_patches`` on the depths predict held, with and without the anchor) and the layout's size."""
     from patchwrap import PatchWrapper
-    from patchwrap.align import align_patches
+    from patchwrap.merging.align import align_patches
 
     size = tuple(img.shape[-2:])
     layout = PatchWrapper(model).plan(size, K)
@@ -852,7 +853,7 @@ def planning_cases(quick: bool) -> list[dict[str, Any]]:
 
 
 def section_planning(args: argparse.Namespace) -> dict[str, Any]:
-    from patchwrap.layout import _plan_layout
+    from patchwrap.planning.layout import _plan_layout
 
     cases = planning_cases(args.quick)
     samples: dict[str, list[float]] = {c["name"]: [] for c in cases}
@@ -877,7 +878,7 @@ def section_planning(args: argparse.Namespace) -> dict[str, Any]:
         out.append({"name": c["name"], "layout": described[c["name"]], "goal_ms": goal, **s})
     print("\n## Planning (uncached, CPU)\n")
     print(f"ms per plan (median of {args.repeats}, interleaved): a new K / camera per repeat (focal x (1 + 1e-6 i); "
-          "the panorama rotated by 1e-6 i rad), patchwrap.layout._INTERVALS cleared before each plan.\n")
+          "the panorama rotated by 1e-6 i rad), patchwrap.planning.layout._INTERVALS cleared before each plan.\n")
     print(md_table(["layout", "patches", "median ms", "IQR ms", "goal ms"], rows))
     return {"cases": out}
 

@@ -5,7 +5,7 @@ pinhole entries.
 
 Formats (DESIGN.md): KITTI annotated depth PNG uint16 / 256; NYU (BTS layout) PNG / 1000; Cityscapes
 depth = baseline fx / d with d = (p - 1) / 256 for p > 1; ``manifest.json`` lists image, depth,
-depth_scale and K or a camera block per sample (``patchwrap.manifest``). A missing or unreadable file raises
+depth_scale and K or a camera block per sample (``patchwrap.data.manifest``). A missing or unreadable file raises
 an error naming the path; a KITTI image without annotated depth is skipped and counted (``skipped``), never
 scored as zeros. ``names()`` lists
 the items' names without reading them and ``fingerprint()`` what identifies the set (evaluate's ``run.json``).
@@ -22,7 +22,7 @@ from typing import Any, Optional, Union
 import cv2
 import numpy as np
 
-from patchwrap.camera import Intrinsics, read_kitti_calibration
+from patchwrap.cameras.intrinsics import Intrinsics, read_kitti_calibration
 
 __all__ = ["ManifestDataset", "KITTIEigen", "NYUv2", "Cityscapes", "read_rgb", "read_depth_png", "read_kitti_calib",
            "NYU_K"]
@@ -95,7 +95,7 @@ class _Dataset:
 
 
 class ManifestDataset(_Dataset):
-    """A folder with ``manifest.json`` (``patchwrap.manifest``): a list of ``{"image", "depth", "depth_scale",
+    """A folder with ``manifest.json`` (``patchwrap.data.manifest``): a list of ``{"image", "depth", "depth_scale",
     "K" | "camera", "depth_kind", "valid_mask"}`` (paths relative to the folder): the generic way to bring any data.
 
     Items: ``{"image", "depth", "camera", "depth_kind", "name"}`` and, for pinhole entries, ``"K"`` (3, 3) as
@@ -108,7 +108,7 @@ class ManifestDataset(_Dataset):
     """
 
     def __init__(self, path: PathLike) -> None:
-        from patchwrap.manifest import read_manifest
+        from patchwrap.data.manifest import read_manifest
 
         p = Path(path)
         manifest = p / "manifest.json" if p.is_dir() else p

@@ -12,7 +12,7 @@ different parts of a wide field of view (``undistort`` sees only its central con
 method's scored pixels and their share of the ground truth beside its errors.
 Beside AbsRel and d1 the report gives the seam metric (``metrics.seam_score``, issue 14) of each patch method on
 its own valid pixels inside the crop, with the seams where its layout's dominant patch changes
-(``patchwrap.layout_geometry.dominant_patch``), and the same seams scored on the ground truth as the
+(``patchwrap.merging.geometry.dominant_patch``), and the same seams scored on the ground truth as the
 reference where that is dense (at least ``DENSE_GROUND_TRUTH`` of the pixels: NYU, rendered depth; not LiDAR).
 Per-image results are appended to ``per_image.jsonl`` as they are computed, so an interrupted run
 continues where it stopped; the report (``report.md``, ``summary.json``, ``per_image.csv``) is made from
@@ -37,8 +37,8 @@ from typing import Any, Optional
 
 import numpy as np
 
-from patchwrap.io import atomic_write, write_image, write_json
-from patchwrap.layout_geometry import dominant_patch
+from patchwrap.data.io import atomic_write, write_image, write_json
+from patchwrap.merging.geometry import dominant_patch
 from patchwrap.validation import check_image
 from patchwrap.wrapper import PatchWrapper
 

@@ -27,7 +27,7 @@ from typing import Any, Optional
 import cv2
 import numpy as np
 
-from patchwrap.io import colorize_depth, inverse_depth_range
+from patchwrap.data.io import colorize_depth, inverse_depth_range
 
 from .metrics import scored_pixels
 
@@ -573,7 +573,7 @@ def predict_figure(rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray, layout
 
 
 def seam_mask(dominant: np.ndarray) -> np.ndarray:
-    """(H, W) bool: pixels where the dominant patch (``patchwrap.layout_geometry.dominant_patch``) differs from the
+    """(H, W) bool: pixels where the dominant patch (``patchwrap.merging.geometry.dominant_patch``) differs from the
     pixel to the right or below, both seen by some patch: the seams of a merge."""
     d = np.asarray(dominant)
     out = np.zeros(d.shape, bool)

@@ -12,7 +12,7 @@ of one kind ("z" or "distance") into the ground truth's kind along the camera's 
 version of the paper's image thirds (``region_masks``, kept for pinhole images).
 
 Seams (issue 14): ``seam_score`` compares the change of log depth across the seams of a merge (where
-``patchwrap.layout_geometry.dominant_patch`` changes) with the change beside them; about 1 when the seams are
+``patchwrap.merging.geometry.dominant_patch`` changes) with the change beside them; about 1 when the seams are
 no rougher than the surface around them, lower is better. The same seams on dense ground truth give the
 reference (real scenes have edges too).
 """
@@ -274,7 +274,7 @@ def seam_score(depth: ArrayLike, valid: Optional[ArrayLike], dominant: ArrayLike
 
     ``depth`` (H, W) metres (any positive unit: the score is invariant to a global scale), ``valid`` (H, W) bool
     or None (then depth > 0 and finite), ``dominant`` (H, W) int: per pixel the index of the patch whose merge
-    weight is the largest, -1 where none sees it (``patchwrap.layout_geometry.dominant_patch(layout)``).
+    weight is the largest, -1 where none sees it (``patchwrap.merging.geometry.dominant_patch(layout)``).
     numpy arrays or torch tensors.
 
     Lower is better: about 1 means the seams are no rougher than the surface around them (a smooth surface

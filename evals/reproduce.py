@@ -44,7 +44,7 @@ def bundle(weights: Path, out: Optional[Path] = None) -> Path:
     from safetensors import safe_open
     from safetensors.torch import load_file, save_file
 
-    from patchwrap.io import atomic_write
+    from patchwrap.data.io import atomic_write
 
     out = DEMO_MODEL if out is None else Path(out)
     state = load_file(str(weights))

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from patchwrap.cameras import Camera, Equirectangular, Fisheye, Mei, Pinhole, camera_from_dict
-from patchwrap.io import atomic_write, write_depth_png, write_image, write_json
+from patchwrap.data.io import atomic_write, write_depth_png, write_image, write_json
 
 __all__ = ["PRESETS", "MATERIALS", "preset_camera", "preset_source_camera", "preset_pose", "CameraPose", "Street",
            "make_street", "random_pose", "cast", "render", "render_frame", "StreetWorld", "TRAIN_SEEDS", "TEST_SEEDS",

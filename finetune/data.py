@@ -7,9 +7,9 @@ camera, and ``"depth_kind"``, "z" or "distance") into patches extracted exactly 
 drawn uniformly over the admissible ones (the layout's rule with its padding margin, so side views are
 drawn), colour bilinearly through H^-1, ground truth by z' = z r_z. Other cameras (fisheye, MEI,
 panoramas), method "warp": a patch direction drawn uniformly over the sphere cap within the camera's
-``max_angle`` and kept when admissible (``patchwrap.fov.admissible_directions``: at most ``padding`` of the
+``max_angle`` and kept when admissible (``patchwrap.planning.fov.admissible_directions``: at most ``padding`` of the
 patch off the camera's valid pixels), so patches look sideways, and backward on a fisheye wider than 180
-degrees or a panorama; the patch camera is upright about ``down`` (``patchwrap.fov.make_ray_patch``), colour
+degrees or a panorama; the patch camera is upright about ``down`` (``patchwrap.planning.fov.make_ray_patch``), colour
 is sampled through the source camera's projection, ground truth is z' = rho q_z from the item's depth of
 either kind. Either way ground truth is splatted when sparse (``patchwrap.extract_depth``). Augmentations
 keep that exact: a roll about the optical axis is composed into the patch rotation (one resampling), a
@@ -30,13 +30,12 @@ from typing import Any, Literal, Optional
 import numpy as np
 import torch
 
-from patchwrap.camera import Intrinsics
-from patchwrap.cameras import Camera, as_camera
-from patchwrap.depth_kinds import camera_cache_key
-from patchwrap.extract import extract_depth, extract_patch_batch
-from patchwrap.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
-from patchwrap.geometry import DEFAULT_DOWN, Rotation
-from patchwrap.layout import PatchCamera, PatchLayout, admissible, make_patch
+from patchwrap.cameras import Camera, as_camera, camera_cache_key
+from patchwrap.cameras.intrinsics import Intrinsics
+from patchwrap.planning.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
+from patchwrap.planning.geometry import DEFAULT_DOWN, Rotation
+from patchwrap.planning.layout import PatchCamera, PatchLayout, admissible, make_patch
+from patchwrap.sampling.extract import extract_depth, extract_patch_batch
 
 __all__ = ["PatchDataset", "PatchDraw", "TrainMethod"]
 
@@ -80,7 +79,7 @@ class _Source:
 
 
 def _camera_key(camera: Camera) -> tuple:
-    """A content key (``patchwrap.depth_kinds.camera_cache_key``, exact): two equal cameras share one instance."""
+    """A content key (``patchwrap.merging.depth_kinds.camera_cache_key``, exact): two equal cameras share one instance."""
     exact, arrays = camera_cache_key(camera)
     return exact, tuple(a.tobytes() for a in arrays)
 
@@ -94,7 +93,7 @@ class PatchDataset(torch.utils.data.Dataset):
     (integer-offset crops, f' = f) or ``"full"`` (the whole image; ``patch_size`` must then be the image
     size or None). ``padding`` is the largest share of a patch outside the image (pinhole sources; default 0)
     or off the camera's valid pixels (warp patches of other cameras; default
-    ``patchwrap.fov.DEFAULT_FOV_PADDING``). ``augment`` switches on the flip (probability
+    ``patchwrap.planning.fov.DEFAULT_FOV_PADDING``). ``augment`` switches on the flip (probability
     ``flip_probability``), the roll (uniform in +-``max_roll_deg``, warp only) and the colour jitter (gamma,
     brightness and per-channel gains in 1 +- ``jitter``). ``fill`` is the RGB in [0, 1] of patch pixels
     outside the image (the model's pad value); those pixels are not ``valid`` and carry no ground truth.
@@ -183,7 +182,7 @@ class PatchDataset(torch.utils.data.Dataset):
 
     def _shared_camera(self, camera: Camera) -> Camera:
         """One instance per camera content (the ``_CAMERA_CACHE`` most recent kept): a reader that builds a new
-        camera object on every read still pays for its valid pixels and rays once (``patchwrap.ray_maps`` keeps
+        camera object on every read still pays for its valid pixels and rays once (``patchwrap.sampling.rays`` keeps
         them on the camera)."""
         key = _camera_key(camera)
         if key in self._cameras:

@@ -1,6 +1,6 @@
 """The training forward pass and its loss: what one batch of patches costs a model, through its adapter.
 
-``TrainForward`` feeds patches through the same input transform as inference (``patchwrap.model_input``)
+``TrainForward`` feeds patches through the same input transform as inference (``patchwrap.model.model_input``)
 and turns the adapter's ``forward_train`` output into metric depth the way the core does at inference;
 ``TrainingLoss`` compares it with the ground truth using the family's own loss.
 """
@@ -12,8 +12,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from patchwrap.adapter import DepthAdapter
-from patchwrap.model_input import InputTransform
+from patchwrap.model.adapter import DepthAdapter
+from patchwrap.model.model_input import InputTransform
 
 from .config import ConfigError, LossConfig
 from .losses import CanonicalL1Loss, ScaleInvariantLoss, valid_mask

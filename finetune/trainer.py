@@ -4,7 +4,7 @@ One loop for one process and for ``torchrun --nproc_per_node N`` (DDP: NCCL on G
 ``DistributedSampler`` splits each epoch; rank 0 alone validates and writes). The adapter's
 ``forward_train`` is wrapped in ``TrainForward``, a module whose ``forward`` runs it, so DDP reduces
 its gradients. The network sees exactly what it sees at inference: the patch of ``patchwrap.finetune.PatchDataset``
-through ``patchwrap.model_input`` (padding to the stride; never a resize that would change the focal a
+through ``patchwrap.model.model_input`` (padding to the stride; never a resize that would change the focal a
 camera-less model must see).
 
 Written under ``out_dir``: ``checkpoints/step_XXXXXXXX/`` (``model.safetensors`` + ``training_state.pt``:
@@ -50,12 +50,12 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from patchwrap.adapter import DepthAdapter
-from patchwrap.camera import Intrinsics
-from patchwrap.io import atomic_write, write_json
-from patchwrap.layout import plan_layout
-from patchwrap.model_input import plan_model_input
-from patchwrap.registry import get_adapter, import_object
+from patchwrap.cameras.intrinsics import Intrinsics
+from patchwrap.data.io import atomic_write, write_json
+from patchwrap.model.adapter import DepthAdapter
+from patchwrap.model.model_input import plan_model_input
+from patchwrap.model.registry import get_adapter, import_object
+from patchwrap.planning.layout import plan_layout
 
 from .config import ConfigError, DatasetConfig, OptimizerConfig, TrainConfig, load_config
 from .data import PatchDataset

@@ -8,7 +8,7 @@ Kannala-Brandt fisheye, MEI, equirectangular panorama).
 
 One import name: the family adapters, the evaluation harness and the trainer install as
 ``patchwrap.adapters``, ``patchwrap.evals`` and ``patchwrap.finetune``. The core (this package's own
-modules) never imports them; it owns the adapter contract (``patchwrap.adapter``).
+modules) never imports them; it owns the adapter contract (``patchwrap.model.adapter``).
 """
 
 import importlib as _importlib
@@ -24,33 +24,33 @@ __version__ = "0.1.0"
 #: Public name -> the module that defines it. Imported on first access (PEP 562), so that ``import
 #: patchwrap`` and ``patchwrap --help`` do not pay for torch.
 _EXPORTS = {
-    "Intrinsics": "camera",
-    "Camera": "cameras",
-    "Pinhole": "cameras",
-    "OpenCV": "cameras",
-    "Fisheye": "cameras",
-    "Mei": "cameras",
-    "Equirectangular": "cameras",
-    "camera_from_dict": "cameras",
-    "read_camera_file": "camera_files",
-    "InputConstraints": "constraints",
-    "PatchCamera": "layout",
-    "PatchLayout": "layout",
-    "plan_layout": "layout",
-    "make_patch": "layout",
-    "coverage_mask": "layout",
-    "extract_patches": "extract",
-    "extract_depth": "extract",
-    "patch_valid_mask": "extract",
-    "DepthPatches": "extract",
-    "merge_patches": "merge",
-    "MergedDepth": "merge",
+    "Intrinsics": "cameras.intrinsics",
+    "Camera": "cameras.models",
+    "Pinhole": "cameras.models",
+    "OpenCV": "cameras.models",
+    "Fisheye": "cameras.models",
+    "Mei": "cameras.models",
+    "Equirectangular": "cameras.models",
+    "camera_from_dict": "cameras.models",
+    "read_camera_file": "cameras.files",
+    "InputConstraints": "model.constraints",
+    "PatchCamera": "planning.layout",
+    "PatchLayout": "planning.layout",
+    "plan_layout": "planning.layout",
+    "make_patch": "planning.layout",
+    "coverage_mask": "planning.layout",
+    "extract_patches": "sampling.extract",
+    "extract_depth": "sampling.extract",
+    "patch_valid_mask": "sampling.extract",
+    "DepthPatches": "sampling.extract",
+    "merge_patches": "merging.merge",
+    "MergedDepth": "merging.merge",
     "PatchWrapper": "wrapper",
     "DepthPrediction": "wrapper",
     "predict_patches": "wrapper",
-    "DepthAdapter": "adapter",
-    "TrainOutput": "adapter",
-    "CallableAdapter": "adapter",
+    "DepthAdapter": "model.adapter",
+    "TrainOutput": "model.adapter",
+    "CallableAdapter": "model.adapter",
 }
 
 __all__ = [
@@ -87,7 +87,7 @@ __all__ = [
 def __getattr__(name: str):
     module = _EXPORTS.get(name)
     if module is None:
-        try:  # a submodule not imported yet (patchwrap.geometry after a bare ``import patchwrap``)
+        try:  # a submodule not imported yet (patchwrap.planning.geometry after a bare ``import patchwrap``)
             return _importlib.import_module(f"{__name__}.{name}")
         except ModuleNotFoundError as exc:
             if exc.name != f"{__name__}.{name}":
@@ -103,12 +103,12 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:
-    from .adapter import CallableAdapter, DepthAdapter, TrainOutput
-    from .camera import Intrinsics
-    from .camera_files import read_camera_file
     from .cameras import Camera, Equirectangular, Fisheye, Mei, OpenCV, Pinhole, camera_from_dict
-    from .constraints import InputConstraints
-    from .extract import DepthPatches, extract_depth, extract_patches, patch_valid_mask
-    from .layout import PatchCamera, PatchLayout, coverage_mask, make_patch, plan_layout
-    from .merge import MergedDepth, merge_patches
+    from .cameras.files import read_camera_file
+    from .cameras.intrinsics import Intrinsics
+    from .merging.merge import MergedDepth, merge_patches
+    from .model.adapter import CallableAdapter, DepthAdapter, TrainOutput
+    from .model.constraints import InputConstraints
+    from .planning.layout import PatchCamera, PatchLayout, coverage_mask, make_patch, plan_layout
+    from .sampling.extract import DepthPatches, extract_depth, extract_patches, patch_valid_mask
     from .wrapper import DepthPrediction, PatchWrapper, predict_patches

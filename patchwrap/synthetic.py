@@ -15,7 +15,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from .geometry import pixel_grid, pixel_rays
+from .planning.geometry import pixel_grid, pixel_rays
 from .validation import check_intrinsics
 
 __all__ = ["DISTANCE_SCALE", "scene_distance", "render_scene", "DistanceOracle", "distance_oracle", "demo_camera"]

@@ -8,9 +8,9 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from .camera import Intrinsics
-from .constraints import InputConstraints
-from .fov import DEFAULT_FOV_PADDING
+from .cameras.intrinsics import Intrinsics
+from .model.constraints import InputConstraints
+from .planning.fov import DEFAULT_FOV_PADDING
 
 __all__ = [
     "check_intrinsics",

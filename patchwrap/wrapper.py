@@ -21,19 +21,20 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from .adapter import CallableAdapter, PatchModel, as_patch_model, model_device
-from .align import Align, PatchScales, align_patches
 from .cache import ToleranceCache
-from .cameras import Camera
-from .constraints import InputConstraints
-from .depth_kinds import DepthKind, camera_cache_key, default_depth_kind, point_map
-from .extract import fill_values, sample_patches, source_for_sampling
-from .fov import DEFAULT_UNDISTORT_FOV
-from .geometry import DEFAULT_DOWN, Rotation
-from .layout import Method, PatchLayout, _plan_layout, input_scale
-from .layout_geometry import merge_geometry, sampling_geometry
-from .merge import DepthAccumulator, MergedDepth, Weight, clean_depth, complete_patches
-from .model_input import plan_model_input
+from .cameras import Camera, camera_cache_key
+from .merging.align import Align, PatchScales, align_patches
+from .merging.depth_kinds import DepthKind, default_depth_kind, point_map
+from .merging.geometry import merge_geometry
+from .merging.merge import DepthAccumulator, MergedDepth, Weight, clean_depth, complete_patches
+from .model.adapter import CallableAdapter, PatchModel, as_patch_model, model_device
+from .model.constraints import InputConstraints
+from .model.model_input import plan_model_input
+from .planning.fov import DEFAULT_UNDISTORT_FOV
+from .planning.geometry import DEFAULT_DOWN, Rotation
+from .planning.layout import Method, PatchLayout, _plan_layout, input_scale
+from .sampling.extract import fill_values, sample_patches, source_for_sampling
+from .sampling.geometry import sampling_geometry
 from .validation import check_cameras_batch, check_image, check_image_range, check_layout_options, check_max_patch_pixels
 
 __all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model",
@@ -116,7 +117,7 @@ class DepthPrediction:
     """Merged prediction: ``depth`` (H, W) or (B, H, W) float32 metres of kind ``depth_kind`` ("z": z-depth,
     "distance": along each pixel's ray), 0 where not ``valid``; ``coverage`` patches per pixel; ``spread``
     weighted std of the overlapping estimates; ``layout`` a PatchLayout (a list for a batch); ``patch_scales``,
-    with ``align``, the per-patch scales and overlap residuals (``patchwrap.align.PatchScales``)."""
+    with ``align``, the per-patch scales and overlap residuals (``patchwrap.merging.align.PatchScales``)."""
 
     depth: Any
     valid: Any
@@ -199,7 +200,7 @@ def predict_patches(
     hears of the masked pixels (default: a warning).
 
     With ``settings.align`` other than ``"none"`` the patches of an image are held until all are predicted, scaled
-    per patch (``patchwrap.align``; ``anchors``: per image an (H, W) full-image depth of the merge's kind for
+    per patch (``patchwrap.merging.align``; ``anchors``: per image an (H, W) full-image depth of the merge's kind for
     ``"anchor"``) and merged; the scales are in ``MergedDepth.patch_scales``.
     """
     groups: dict[tuple[tuple[int, int], float, bool], list[int]] = {}
@@ -426,7 +427,7 @@ class PatchWrapper:
         preset) and PatchWrapper's (``method``, ``patch_size``, ``batch_size``, ...) in one call;
         the wrapper plans with the adapter's current constraints unless ``constraints`` is given.
         """
-        from .registry import get_adapter
+        from .model.registry import get_adapter
 
         adapter_cls = get_adapter(name)
         wrapper_names = set(inspect.signature(cls.__init__).parameters) - {"self", "model"}

@@ -29,8 +29,8 @@ from patchwrap import InputConstraints, PatchWrapper
 from patchwrap.adapters.depth_anything_v2 import DepthAnythingV2Adapter
 from patchwrap.adapters.dpt import DPTAdapter
 from patchwrap.adapters.newcrfs import NeWCRFsAdapter
-from patchwrap.model_input import plan_model_input
-from patchwrap.registry import get_adapter
+from patchwrap.model.model_input import plan_model_input
+from patchwrap.model.registry import get_adapter
 
 FAMILIES = ("newcrfs", "dpt", "depth_anything_v2")
 ADAPTER_CLASSES = {"newcrfs": NeWCRFsAdapter, "dpt": DPTAdapter, "depth_anything_v2": DepthAnythingV2Adapter}

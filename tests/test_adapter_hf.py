@@ -40,8 +40,8 @@ from transformers import (  # noqa: E402
 
 from patchwrap import PatchWrapper  # noqa: E402
 from patchwrap.adapters.hf import HFDepthAdapter  # noqa: E402
-from patchwrap.model_input import plan_model_input  # noqa: E402
-from patchwrap.registry import get_adapter  # noqa: E402
+from patchwrap.model.model_input import plan_model_input  # noqa: E402
+from patchwrap.model.registry import get_adapter  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # the documented recipes (ADAPTERS.md; transformers' image processors), written out independently

@@ -28,8 +28,8 @@ from standins import StandInMetric3D, TinyRAFTDecoder
 from patchwrap import InputConstraints, PatchWrapper
 from patchwrap.adapters.metric3d import Metric3DAdapter
 from patchwrap.finetune import TrainForward
-from patchwrap.model_input import plan_model_input
-from patchwrap.registry import get_adapter
+from patchwrap.model.model_input import plan_model_input
+from patchwrap.model.registry import get_adapter
 
 MEAN = (123.675, 116.28, 103.53)
 STD = (58.395, 57.12, 57.375)

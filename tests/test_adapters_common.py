@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from patchwrap import PatchWrapper
-from patchwrap.registry import get_adapter, list_adapters, plugin_errors
+from patchwrap.model.registry import get_adapter, list_adapters, plugin_errors
 
 BUILTINS = ("callable", "metric3d", "unidepth", "newcrfs", "dpt", "depth_anything_v2", "hf")
 K = np.array([[200.0, 0.0, 191.5], [0.0, 200.0, 63.5], [0.0, 0.0, 1.0]])
@@ -32,7 +32,7 @@ def test_every_builtin_is_registered_and_loads():
     assert set(BUILTINS) <= set(names)
     assert not {n: e for n, e in plugin_errors().items() if n in BUILTINS}
     for name in BUILTINS:
-        assert get_adapter(name).__module__.startswith(("patchwrap.adapters.", "patchwrap.adapter"))
+        assert get_adapter(name).__module__.startswith(("patchwrap.adapters.", "patchwrap.model.adapter"))
 
 
 def test_from_adapter_routes_a_shared_option_to_the_adapter():

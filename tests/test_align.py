@@ -1,4 +1,4 @@
-"""Per-patch scale alignment (patchwrap.align, merge_patches(align=...)) on the analytic oracle with a known
+"""Per-patch scale alignment (patchwrap.merging.align, merge_patches(align=...)) on the analytic oracle with a known
 per-patch scale error: the truth comes back up to one global factor, and with an anchor, exactly."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from patchwrap import InputConstraints, PatchWrapper, extract_patches
-from patchwrap.align import solve_patch_scales
-from patchwrap.layout import _plan_layout
-from patchwrap.merge import merge_patches
+from patchwrap.merging.align import solve_patch_scales
+from patchwrap.merging.merge import merge_patches
+from patchwrap.planning.layout import _plan_layout
 from patchwrap.synthetic import DistanceOracle, render_scene
 
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
@@ -132,7 +132,7 @@ def _wrapper_errors(camera, image, truth, align, **kw):
 
 def test_the_wrapper_aligns_pinhole_patches_and_anchors_them_on_the_full_image():
     from patchwrap.evals.metrics import seam_score
-    from patchwrap.layout_geometry import dominant_patch
+    from patchwrap.merging.geometry import dominant_patch
 
     image, z_true = render_scene(SIZE, KITTI_K)
     kw = dict(constraints=InputConstraints(), patch_size=(288, 448), focal=721.5377)

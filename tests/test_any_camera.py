@@ -14,11 +14,11 @@ import torch
 
 from patchwrap import PatchWrapper
 from patchwrap.cameras import Equirectangular, Fisheye, OpenCV, Pinhole, camera_from_dict
-from patchwrap.extract import extract_depth, extract_patches
-from patchwrap.fov import plan_fov_layout
-from patchwrap.geometry import homography_image_to_patch, patch_intrinsics, rotation_toward_ray
-from patchwrap.layout import PatchCamera, PatchLayout, plan_layout
-from patchwrap.merge import merge_patches
+from patchwrap.merging.merge import merge_patches
+from patchwrap.planning.fov import plan_fov_layout
+from patchwrap.planning.geometry import homography_image_to_patch, patch_intrinsics, rotation_toward_ray
+from patchwrap.planning.layout import PatchCamera, PatchLayout, plan_layout
+from patchwrap.sampling.extract import extract_depth, extract_patches
 from patchwrap.synthetic import DISTANCE_SCALE, DistanceOracle, render_scene, scene_distance
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -192,7 +192,7 @@ def _kitti360():
 
 
 def _lost_in_collisions(camera, layout, depth: np.ndarray) -> np.ndarray:
-    """Independently of patchwrap.extract: the LiDAR pixels (H, W) that some patch sees but that lose their patch
+    """Independently of patchwrap.sampling.extract: the LiDAR pixels (H, W) that some patch sees but that lose their patch
     pixel there to a nearer point (the splat keeps the nearest one)."""
     ys, xs = np.nonzero(depth > 0)
     rays, ok = camera.unproject(np.stack([xs, ys], 1).astype(np.float64))

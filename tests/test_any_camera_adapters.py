@@ -11,7 +11,7 @@ from standins import StandInMetric3D, StandInUniDepth, make_model
 
 from patchwrap import PatchWrapper
 from patchwrap.cameras import Equirectangular, camera_from_dict
-from patchwrap.model_input import plan_model_input
+from patchwrap.model.model_input import plan_model_input
 
 KITTI360_CAMERA = camera_from_dict({
     "model": "mei", "width": 1400, "height": 1400, "fx": 1336.3220825849971, "fy": 1335.7883350012958,

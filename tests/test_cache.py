@@ -12,7 +12,7 @@ import torch
 from patchwrap import PatchWrapper
 from patchwrap.adapters.baseline import BaselineAdapter, BaselineDepthNet
 from patchwrap.cache import ToleranceCache
-from patchwrap.registry import BUILTIN_ADAPTERS, get_adapter
+from patchwrap.model.registry import BUILTIN_ADAPTERS, get_adapter
 
 K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
 SIZE = (375, 1242)

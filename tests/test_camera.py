@@ -1,4 +1,4 @@
-"""Intrinsics (patchwrap/camera.py) and patch intrinsics (patchwrap/geometry.py).
+"""Intrinsics (patchwrap/cameras/intrinsics.py) and patch intrinsics (patchwrap/planning/geometry.py).
 
 Convention under test (DESIGN.md): pixel centres at integer coordinates; resize by (sx, sy):
 fx' = sx fx, cx' = sx (cx + 0.5) - 0.5; crop at (x0, y0): c' = c - (x0, y0); horizontal flip of a
@@ -17,8 +17,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from patchwrap import Intrinsics
-from patchwrap.camera import read_kitti_calibration
-from patchwrap.geometry import patch_intrinsics
+from patchwrap.cameras.intrinsics import read_kitti_calibration
+from patchwrap.planning.geometry import patch_intrinsics
 
 # KITTI raw 2011_09_26, P_rect_02 (the 4th column carries the stereo baseline).
 KITTI_F, KITTI_CX, KITTI_CY = 721.5377, 609.5593, 172.854

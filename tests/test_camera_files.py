@@ -1,4 +1,4 @@
-"""Camera files (patchwrap/camera_files.py): COLMAP cameras.txt, ROS / OpenCV / JSON calibrations, KITTI-360 yaml.
+"""Camera files (patchwrap/cameras/files.py): COLMAP cameras.txt, ROS / OpenCV / JSON calibrations, KITTI-360 yaml.
 
 Every camera read is checked by projecting rays and comparing with an independent reference: cv2.projectPoints,
 cv2.fisheye.projectPoints or the Kannala-Brandt formula, under patchwrap's pixel convention (pixel centres at
@@ -15,14 +15,14 @@ import cv2
 import numpy as np
 import pytest
 
-from patchwrap.camera_files import (
+from patchwrap.cameras import camera_from_dict
+from patchwrap.cameras.files import (
     read_camera_file,
     read_colmap_camera,
     read_colmap_cameras,
     read_kitti360_calibration,
     read_opencv_calibration,
 )
-from patchwrap.cameras import camera_from_dict
 
 
 def rays(max_deg: float) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Camera models beyond pinhole (patchwrap/cameras.py).
+"""Camera models beyond pinhole (patchwrap/cameras/models.py).
 
 Convention under test (DESIGN.md "Any camera"): pixel centres at integer coordinates; camera frame x
 right, y down, z forward; unit rays. References: cv2.projectPoints / cv2.undistortPoints (OpenCV),
@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from patchwrap import Intrinsics
-from patchwrap.cameras import (
+from patchwrap.cameras.models import (
     CAMERA_MODELS,
     PINHOLE_MAX_ANGLE,
     Camera,

@@ -52,15 +52,15 @@ def test_kitti_eigen_layout(tmp_path):
 
 
 def test_kitti_reader_takes_k_from_the_core_calibration_reader(tmp_path, monkeypatch):
-    import patchwrap.camera
+    import patchwrap.cameras.intrinsics
     import patchwrap.evals.datasets as datasets
 
-    assert datasets.read_kitti_calib is patchwrap.camera.read_kitti_calibration  # one reader, the old name kept
+    assert datasets.read_kitti_calib is patchwrap.cameras.intrinsics.read_kitti_calibration  # one reader, the old name kept
     seen = []
 
     def spy(path, camera="02"):
         seen.append(path)
-        return patchwrap.camera.read_kitti_calibration(path, camera)
+        return patchwrap.cameras.intrinsics.read_kitti_calibration(path, camera)
 
     monkeypatch.setattr(datasets, "read_kitti_calibration", spy)
     raw, gt = tmp_path / "raw", tmp_path / "depth"
@@ -219,7 +219,7 @@ def test_pinhole_manifest_items_carry_a_pinhole_camera_too(tmp_path):
 
 
 def test_manifest_dataset_refuses_entries_without_depth_and_bad_cameras(tmp_path):
-    from patchwrap.manifest import ManifestError
+    from patchwrap.data.manifest import ManifestError
 
     (tmp_path / "manifest.json").write_text(json.dumps([{"image": "a.png", "K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}]))
     with pytest.raises(ValueError, match=r"sample 0 \(a.png\) lacks depth, depth_scale"):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from patchwrap import PatchWrapper
-from patchwrap.cli import main
+from patchwrap.cli.commands import main
 from patchwrap.evals.datasets import ManifestDataset
 from patchwrap.evals.evaluate import RunMismatchError, evaluate
 from patchwrap.synthetic import DistanceOracle, demo_camera, render_scene
@@ -259,7 +259,7 @@ def test_report_names_model_adapter_checkpoint_data_crop_depth_range_and_date(tm
     header = {line[2:].split(": ", 1)[0]: line[2:].split(": ", 1)[1] for line in lines[:12] if line.startswith("- ")}
     assert lines[0] == "# Evaluation on 2 images"
     assert header["Model"] == "report_constant_model.ConstantDepth (factory report_constant_model:build)"
-    assert header["Adapter"] == "patchwrap.adapter.CallableAdapter (--adapter callable)"
+    assert header["Adapter"] == "patchwrap.model.adapter.CallableAdapter (--adapter callable)"
     assert header["Checkpoint"].startswith(str(ckpt.resolve()))
     assert header["Data"].startswith(f"ManifestDataset at {data.resolve()}, 2 images (im0, im1)")
     assert header["Crop"] == "garg" and header["Depth range"].startswith("0.001 m to 60 m")

@@ -1,6 +1,6 @@
 """Ground truth into patch cameras (DESIGN.md "Depth between frames"), on the real frames of ../shared/data.
 
-Every expected value here is computed independently of patchwrap.extract, in float64 numpy, from the
+Every expected value here is computed independently of patchwrap.sampling.extract, in float64 numpy, from the
 patch camera's homography H = K' R K^-1 alone:
 - splatting: each valid image pixel p goes to the patch pixel (floor(u + 0.5), floor(v + 0.5)) with
   (u, v) = ((Hp)_x, (Hp)_y) / (Hp)_z, (Hp)_z > 0; its patch depth is z * r_z with r_z = (Hp)_z; the
@@ -22,8 +22,8 @@ import pytest
 import torch
 from conftest import require_data
 
-from patchwrap.extract import SPARSE_DENSITY, extract_depth
-from patchwrap.layout import PatchLayout, make_patch, plan_layout
+from patchwrap.planning.layout import PatchLayout, make_patch, plan_layout
+from patchwrap.sampling.extract import SPARSE_DENSITY, extract_depth
 
 SPARSE_SETS = ("kitti_raw", "kitti_object", "nuscenes")
 WARP_METHODS = ("warp_default", "warp_size", "warp_focal")

@@ -14,8 +14,8 @@ from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, m
 from patchwrap.cameras import Camera, Equirectangular, Fisheye, OpenCV, Pinhole, camera_from_dict
 from patchwrap.evals.datasets import ManifestDataset
 from patchwrap.finetune.data import PatchDataset
-from patchwrap.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
-from patchwrap.geometry import fraction_outside
+from patchwrap.planning.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
+from patchwrap.planning.geometry import fraction_outside
 from patchwrap.synthetic import DistanceOracle, render_scene, scene_distance
 
 
@@ -253,7 +253,7 @@ def _scene_item(camera, depth_kind=None, keep=None, seed=0, name="scene", size=(
 
 
 def _patch_source_pixels(camera, patch):
-    """Independently of patchwrap.extract: the nearest source pixel (x, y) of every patch pixel, (h, w) each, and
+    """Independently of patchwrap.sampling.extract: the nearest source pixel (x, y) of every patch pixel, (h, w) each, and
     whether the patch pixel sees the scene: all 2 x 2 source pixels of its bilinear read are valid."""
     h, w = patch.size
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)

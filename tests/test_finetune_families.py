@@ -17,7 +17,7 @@ from standins import FakeCamera
 from torch import nn
 
 from patchwrap.finetune import train
-from patchwrap.registry import get_adapter, import_object
+from patchwrap.model.registry import get_adapter, import_object
 
 
 class TinyUserNet(nn.Module):

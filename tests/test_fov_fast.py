@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from patchwrap import fov as F
 from patchwrap.cameras import OpenCV
-from patchwrap.constraints import InputConstraints
 from patchwrap.evals import world
-from patchwrap.geometry import patch_border_points, patch_intrinsics, rotations_toward_rays
-from patchwrap.patch_camera import PatchCamera
+from patchwrap.model.constraints import InputConstraints
+from patchwrap.planning import fov as F
+from patchwrap.planning.geometry import patch_border_points, patch_intrinsics, rotations_toward_rays
+from patchwrap.planning.patch import PatchCamera
 
 #: Exact scalings of the non-pinhole presets, small enough for tests.
 SMALL = {"fisheye190": 0.25, "kitti360": 0.25, "panorama": 0.25}

@@ -1,4 +1,4 @@
-"""Patch-camera rotations (patchwrap/geometry.py) and patch extraction (patchwrap/extract.py).
+"""Patch-camera rotations (patchwrap/planning/geometry.py) and patch extraction (patchwrap/sampling/extract.py).
 
 Convention under test (DESIGN.md): pixel centres at integer coordinates; R = R_patch_from_image turns
 the image camera toward the patch centre; H = K' R K^-1 maps image pixels to patch pixels and a patch
@@ -21,9 +21,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, make_patch, patch_valid_mask, plan_layout
-from patchwrap.extract import extract_patch_batch
-from patchwrap.geometry import homography_image_to_patch, rotation_toward
-from patchwrap.layout import PatchCamera
+from patchwrap.planning.geometry import homography_image_to_patch, rotation_toward
+from patchwrap.planning.layout import PatchCamera
+from patchwrap.sampling.extract import extract_patch_batch
 
 PATCH = (300, 450)
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from patchwrap import make_patch
-from patchwrap.geometry import depth_ratio, rotation_toward
+from patchwrap.planning.geometry import depth_ratio, rotation_toward
 
 focal = st.floats(100.0, 2000.0)
 side = st.integers(8, 800)

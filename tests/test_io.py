@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from patchwrap.io import atomic_write, colorize_depth, inverse_depth_range, write_json, write_npy
+from patchwrap.data.io import atomic_write, colorize_depth, inverse_depth_range, write_json, write_npy
 
 
 def test_interrupted_write_keeps_the_old_file(tmp_path):
@@ -56,7 +56,7 @@ def test_atomic_files_get_the_mode_open_would_give(tmp_path, umask):
     import os
     import stat
 
-    from patchwrap.io import write_depth_png
+    from patchwrap.data.io import write_depth_png
 
     old = os.umask(umask)
     try:

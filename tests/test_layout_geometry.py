@@ -1,4 +1,4 @@
-"""The per-layout geometry cache (patchwrap.layout_geometry): cached and uncached paths agree bit for bit, the cache
+"""The per-layout geometry cache (patchwrap.sampling.geometry): cached and uncached paths agree bit for bit, the cache
 is keyed by what the geometry depends on and bounded, and predict streams batches through it."""
 
 from __future__ import annotations
@@ -12,10 +12,11 @@ import torch
 from patchwrap import InputConstraints, PatchWrapper
 from patchwrap.cache import ToleranceCache
 from patchwrap.cameras import Fisheye, Mei
-from patchwrap.extract import extract_patch_batch
-from patchwrap.layout import _plan_layout
-from patchwrap.layout_geometry import GEOMETRY_CACHE, merge_geometry, sampling_geometry
-from patchwrap.merge import merge_patches
+from patchwrap.merging.geometry import merge_geometry
+from patchwrap.merging.merge import merge_patches
+from patchwrap.planning.layout import _plan_layout
+from patchwrap.sampling.extract import extract_patch_batch
+from patchwrap.sampling.geometry import GEOMETRY_CACHE, sampling_geometry
 from patchwrap.wrapper import predict_patches
 
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
@@ -209,7 +210,7 @@ def test_a_cuda_prediction_synchronises_with_the_host_once():
 
 
 def test_the_dominant_patch_is_the_nearest_centre_of_a_crop_row():
-    from patchwrap.layout_geometry import dominant_patch
+    from patchwrap.merging.geometry import dominant_patch
 
     layout = _plan_layout(SIZE, KITTI_K, constraints=InputConstraints(), method="crop", patch_size=(375, 448),
                           num_patches=4)

@@ -1,4 +1,4 @@
-"""The manifest.json schema (patchwrap.manifest): every real data folder parses; errors name entry and key."""
+"""The manifest.json schema (patchwrap.data.manifest): every real data folder parses; errors name entry and key."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from patchwrap.manifest import ManifestError, UnsupportedCameraError, read_manifest
+from patchwrap.data.manifest import ManifestError, UnsupportedCameraError, read_manifest
 
 K = [[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]
 

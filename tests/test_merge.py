@@ -1,6 +1,6 @@
 """merge_patches (DESIGN.md "Merge" and "Depth between frames") against an independent float64 reference.
 
-The reference below never calls patchwrap.merge: for image pixel p, q = H p gives the continuous patch
+The reference below never calls patchwrap.merging.merge: for image pixel p, q = H p gives the continuous patch
 coordinate u = (q_x, q_y) / q_z and r_z = q_z; the patch is reached iff r_z > 0 and u lies in
 [-0.5, w - 0.5) x [-0.5, h - 0.5); its estimate is z'(nearest patch pixel) / r_z; the log-weight is
 -((u_x - c'_x)^2 + (u_y - c'_y)^2) / (w + h) (+ log confidence), merged in the log domain in float64.
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from patchwrap.layout import PatchLayout, coverage_mask, make_patch, plan_layout
-from patchwrap.merge import MergedDepth, footprint_box, merge_patches
+from patchwrap.merging.merge import MergedDepth, footprint_box, merge_patches
+from patchwrap.planning.layout import PatchLayout, coverage_mask, make_patch, plan_layout
 
 # KITTI P_rect_02 of 2011_09_26 (the K of ../shared/data/kitti_raw), 375 x 1242
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])

@@ -221,9 +221,9 @@ def scaled(depth, dominant, factors):
 
 
 def kitti_dominant(method="warp"):
-    from patchwrap.constraints import InputConstraints
-    from patchwrap.layout import _plan_layout
-    from patchwrap.layout_geometry import dominant_patch
+    from patchwrap.merging.geometry import dominant_patch
+    from patchwrap.model.constraints import InputConstraints
+    from patchwrap.planning.layout import _plan_layout
 
     layout = _plan_layout((375, 1242), KITTI_K, constraints=InputConstraints(), method=method)
     return dominant_patch(layout).numpy(), len(layout.patches)
@@ -265,7 +265,7 @@ def test_crop_layout_and_torch_input():
 def test_a_real_gaussian_merge_of_disagreeing_patches_shows_its_seams():
     """The wrapper's own merge blends the patches over a few pixels: the score still tells it from an exact merge."""
     from patchwrap import PatchWrapper
-    from patchwrap.layout_geometry import dominant_patch
+    from patchwrap.merging.geometry import dominant_patch
     from patchwrap.synthetic import DistanceOracle, render_scene
 
     factors = torch.tensor([0.9, 1.1, 0.95])

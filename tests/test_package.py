@@ -85,7 +85,7 @@ def test_core_imports_nothing_above_it():
 
 
 def test_importing_and_running_the_core_loads_nothing_above_it():
-    code = ("import sys, numpy as np, torch, patchwrap, patchwrap.cli, patchwrap.registry\n"
+    code = ("import sys, numpy as np, torch, patchwrap, patchwrap.cli, patchwrap.model.registry\n"
             "from patchwrap import PatchWrapper\n"
             "w = PatchWrapper(lambda x: torch.ones(x.shape[0], *x.shape[-2:]), patch_size=(32, 48))\n"
             "w.predict(np.zeros((64, 192, 3), np.uint8), np.array([[100., 0, 95.5], [0, 100., 31.5], [0, 0, 1]]))\n"
@@ -121,7 +121,7 @@ def test_imports_have_no_cycles():
 
 
 def test_family_adapters_never_resize_or_rescale_depth():
-    """Resizing, padding and depth conversion belong to the core (``patchwrap.model_input``): no adapter
+    """Resizing, padding and depth conversion belong to the core (``patchwrap.model.model_input``): no adapter
     class calls ``interpolate``/``pad`` or multiplies by a focal itself."""
     bad = []
     for path in (ROOT / "adapters").glob("*.py"):
@@ -149,7 +149,7 @@ def test_a_source_checkout_resolves_the_builtin_adapters_without_install_metadat
     """``python -S`` with only the checkout and the dependencies on the path: no .pth (so no editable
     finder) and no entry point of patchwrap; the registry still finds every built-in adapter."""
     code = ("import importlib.metadata as md, patchwrap, patchwrap.adapters, patchwrap.evals.demo\n"
-            "from patchwrap.registry import BUILTIN_ADAPTERS, get_adapter\n"
+            "from patchwrap.model.registry import BUILTIN_ADAPTERS, get_adapter\n"
             "assert not list(md.entry_points(group='patchwrap.adapters')), 'an entry point is visible'\n"
             "print(patchwrap.adapters.__file__)\n"
             "print(' '.join(get_adapter(n).__name__ for n in sorted(BUILTIN_ADAPTERS)))\n")

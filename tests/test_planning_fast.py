@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from patchwrap import coverage_mask, plan_layout
-from patchwrap import layout as L
-from patchwrap.footprints import column_spans, footprint_points, pair_union_mask, union_counts, union_mask, union_sizes
-from patchwrap.geometry import patch_corners
+from patchwrap.planning import layout as L
+from patchwrap.planning.footprints import column_spans, footprint_points, pair_union_mask, union_counts, union_mask, union_sizes
+from patchwrap.planning.geometry import patch_corners
 
 KITTI_SIZE = (375, 1242)
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])

@@ -8,8 +8,9 @@ import warnings
 import pytest
 import torch
 
-from patchwrap import InputConstraints, PatchWrapper, registry
-from patchwrap.registry import get_adapter, list_adapters, plugin_errors, register_adapter
+from patchwrap import InputConstraints, PatchWrapper
+from patchwrap.model import registry
+from patchwrap.model.registry import get_adapter, list_adapters, plugin_errors, register_adapter
 
 
 @pytest.fixture
@@ -40,7 +41,7 @@ def make_plugin_distribution(root, modules: dict[str, str], entry_points: dict[s
 TOY = """
     import torch
     from patchwrap.adapters.base import DepthAdapter, TrainOutput
-    from patchwrap.constraints import InputConstraints
+    from patchwrap.model.constraints import InputConstraints
 
     class ToyAdapter(DepthAdapter):
         name = "toy"

@@ -156,7 +156,7 @@ def test_full_method_pads_to_stride_and_crops_back():
 
 
 def _float64_merge(patch_depths: np.ndarray, layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """DESIGN.md "Merge" in float64 numpy, independent of patchwrap.merge: depth, valid, spread (H, W)."""
+    """DESIGN.md "Merge" in float64 numpy, independent of patchwrap.merging.merge: depth, valid, spread (H, W)."""
     H_img, W_img = layout.image_size
     h, w = layout.patch_size
     xs, ys = np.meshgrid(np.arange(W_img, dtype=np.float64), np.arange(H_img, dtype=np.float64))

@@ -26,7 +26,7 @@ class InputConstraints(BaseModel):
     - ``pad_value``: RGB in [0, 1] written where an input must be padded.
     - ``camera_input``: whether the network uses the patch K.
 
-    How the network's output becomes metric z-depth, in this order (``patchwrap.model_input``; the
+    How the network's output becomes metric z-depth, in this order (``patchwrap.model.model_input``; the
     adapters never resize or rescale depth themselves):
 
     - ``output_resize``: the output may have another size than the input while covering the same view

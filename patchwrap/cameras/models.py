@@ -4,7 +4,7 @@ Five models share one interface (:class:`Camera`): :class:`Pinhole`, :class:`Ope
 ``cv2.projectPoints``), :class:`Fisheye` (Kannala-Brandt, ``cv2.fisheye``), :class:`Mei` (unified
 omnidirectional, ``cv2.omnidir``, KITTI-360 image_02/03) and :class:`Equirectangular` (panoramas and
 windows of them). ``camera_from_dict`` reads the camera blocks of the data manifests, ``as_camera``
-turns a K, an :class:`~patchwrap.camera.Intrinsics`, a dict or a camera into a camera.
+turns a K, an :class:`~patchwrap.cameras.intrinsics.Intrinsics`, a dict or a camera into a camera.
 
 Convention (every camera here): pixel centres at integer coordinates, an image of width W spans
 x in [-0.5, W - 0.5]; camera frame x right, y down, z forward; rays are unit vectors, angles in radians.
@@ -31,8 +31,9 @@ fisheye and MEI images normally hold an image circle, so there the fold only bou
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Hashable, Mapping
 from dataclasses import KW_ONLY, dataclass
 from functools import cached_property
 from types import SimpleNamespace
@@ -41,7 +42,7 @@ from typing import Any, ClassVar, NamedTuple, Optional, Union
 import numpy as np
 import torch
 
-from .camera import Intrinsics
+from .intrinsics import Intrinsics
 
 __all__ = [
     "Camera",
@@ -54,6 +55,7 @@ __all__ = [
     "camera_from_dict",
     "as_camera",
     "PINHOLE_MAX_ANGLE",
+    "camera_cache_key",
 ]
 
 #: Default max_angle of Pinhole and OpenCV cameras: just under 90 degrees (their rays need Z > 0).
@@ -1701,3 +1703,22 @@ def as_camera(camera_or_K: Any, image_size: Optional[tuple[int, int]] = None, na
     if size is not None and camera.image_size != size:
         raise ValueError(f"{name} is for images of (H, W) = {camera.image_size}, but image_size is {size}")
     return camera
+
+
+_INTRINSICS = ("fx", "fy", "cx", "cy")
+
+
+def camera_cache_key(camera: Camera) -> tuple[Hashable, tuple[np.ndarray, ...]]:
+    """(exact part, float arrays) of a camera for ``ToleranceCache``: the model, size, parameter names and a
+    hash of the mask are exact; focal lengths and principal point are one array, the other parameters (xi,
+    distortion, max_angle, a window) another, so each is compared relative to its own scale."""
+    d = camera.to_dict()
+    mask = camera.mask
+    digest = None if mask is None else hashlib.blake2b(np.packbits(np.asarray(mask, bool)).tobytes() +
+                                                       str(np.shape(mask)).encode(), digest_size=16).hexdigest()
+    numeric = {k: float(v) for k, v in d.items() if k not in ("model", "width", "height") and
+               isinstance(v, (int, float)) and not isinstance(v, bool)}
+    intrinsics = [k for k in _INTRINSICS if k in numeric]
+    others = sorted(k for k in numeric if k not in intrinsics)
+    exact = (d["model"], camera.width, camera.height, tuple(intrinsics), tuple(others), digest)
+    return exact, (np.array([numeric[k] for k in intrinsics]), np.array([numeric[k] for k in others]))

@@ -2,7 +2,7 @@
 
 An adapter owns the family's normalisation, input layout, call convention and output conversion.
 It never resizes, pads or rescales depth: the core does those, once, from ``constraints``
-(``patchwrap.model_input``), at inference and in training alike. The family adapters
+(``patchwrap.model.model_input``), at inference and in training alike. The family adapters
 (``patchwrap.adapters``) build on this module; it depends on nothing above the core.
 """
 

@@ -23,7 +23,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, RootModel, ValidationError, field_validator, model_validator
 
 if TYPE_CHECKING:
-    from .cameras import Camera
+    from ..cameras import Camera
 
 __all__ = ["ManifestError", "UnsupportedCameraError", "ManifestEntry", "Manifest", "read_manifest",
            "SUPPORTED_CAMERA_MODELS"]
@@ -72,7 +72,7 @@ class _CameraBlockError(ValueError):
 def _build_camera(block: dict[str, Any], image_size: Optional[tuple[int, int]] = None) -> Camera:
     """The Camera of a ``camera`` block; a pinhole block without a size takes ``image_size`` (H, W)."""
     # _dict_fields: the keys each model takes (the table camera_from_dict checks them with)
-    from .cameras import CAMERA_MODELS, _dict_fields, camera_from_dict
+    from ..cameras.models import CAMERA_MODELS, _dict_fields, camera_from_dict
 
     model = block.get("model")
     if model not in CAMERA_MODELS:
@@ -117,7 +117,7 @@ class ManifestEntry(BaseModel):
     def _check_K(cls, value: Any) -> Any:
         if value is None:
             return value
-        from .camera import Intrinsics
+        from ..cameras.intrinsics import Intrinsics
 
         Intrinsics.from_matrix(np.asarray(value, dtype=np.float64))  # ValueError: focal <= 0, skew, last row
         return value
@@ -185,7 +185,7 @@ class ManifestEntry(BaseModel):
         the entry in errors (default: its image). Raises ``ManifestError`` naming the key (``camera.width``,
         ``valid_mask``), ``FileNotFoundError`` for a missing file.
         """
-        from .cameras import Pinhole
+        from ..cameras import Pinhole
 
         root = Path(root)
         where = where or self.image

@@ -17,9 +17,10 @@ from typing import Literal, Optional, Union
 import cv2
 import numpy as np
 
-from .camera import Intrinsics
-from .cameras import Camera, as_camera
-from .constraints import InputConstraints
+from ..cameras import Camera, as_camera
+from ..cameras.intrinsics import Intrinsics
+from ..model.constraints import InputConstraints
+from ..model.model_input import plan_model_input
 from .footprints import (
     corner_margins,
     footprint_columns,
@@ -40,8 +41,7 @@ from .geometry import (
     rotations_toward,
     rotations_z,
 )
-from .model_input import plan_model_input
-from .patch_camera import Method, PatchCamera, PatchLayout
+from .patch import Method, PatchCamera, PatchLayout
 
 __all__ = ["Method", "PatchCamera", "PatchLayout", "plan_layout", "make_patch", "admissible", "coverage_mask",
            "enclosed_holes", "input_scale", "DEFAULT_MAX_PATCH_PIXELS"]
@@ -860,7 +860,7 @@ def plan_layout(
 
     ``K`` is a pinhole 3x3 matrix / ``Intrinsics``, or any camera of ``patchwrap.cameras`` (its size must be
     ``image_size``). Pinhole sources (and OpenCV without distortion) are planned as below; other cameras over
-    their field of view (``patchwrap.fov``: greedy placement of upright patches about ``down``, the source's +y
+    their field of view (``patchwrap.planning.fov``: greedy placement of upright patches about ``down``, the source's +y
     unless gravity is known). ``method="undistort"`` is one rectified square view of ``undistort_fov`` degrees
     along the optical axis; ``"crop"`` and ``"full"`` of a non-pinhole source see it as the pinhole of its
     on-axis resolution (``camera.pinhole_K()``), as users do without patchwrap.
@@ -919,7 +919,7 @@ def _plan_layout(
     down=DEFAULT_DOWN, undistort_fov: float = DEFAULT_UNDISTORT_FOV,
 ) -> PatchLayout:
     """plan_layout without warnings: what it would warn about is in the layout's ``notes``."""
-    from .validation import check_intrinsics, check_intrinsics_fit, check_layout_args, check_max_patch_pixels
+    from ..validation import check_intrinsics, check_intrinsics_fit, check_layout_args, check_max_patch_pixels
 
     c = constraints if constraints is not None else InputConstraints()
     image_size, patch_size = check_layout_args(

@@ -30,10 +30,10 @@ from typing import Optional
 
 import numpy as np
 
-from .cameras import Camera
-from .constraints import InputConstraints
+from ..cameras import Camera
+from ..model.constraints import InputConstraints
 from .geometry import DEFAULT_DOWN, patch_border_points, patch_intrinsics, rotations_toward_rays, rotations_z
-from .patch_camera import PatchCamera, PatchLayout
+from .patch import PatchCamera, PatchLayout
 
 __all__ = ["plan_fov_layout", "make_ray_patch", "admissible_directions", "fov_coverage",
            "candidate_directions", "DEFAULT_FOV_TARGET",

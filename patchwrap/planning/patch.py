@@ -14,7 +14,7 @@ from typing import Literal, Optional
 import numpy as np
 import torch
 
-from .cameras import Camera, Pinhole
+from ..cameras import Camera, Pinhole
 from .geometry import DEFAULT_DOWN, Rotation, footprint, patch_border_points
 
 __all__ = ["Method", "PatchCamera", "PatchLayout", "patch_outline"]

@@ -16,10 +16,10 @@ from typing import Literal, Optional, Union
 
 import torch
 
+from ..planning.patch import PatchLayout
 from .align import ALIGN_MODES, Align, PatchScales, align_patches
 from .depth_kinds import DepthKind
-from .layout_geometry import MergeGeometry, footprint_box, merge_geometry
-from .patch_camera import PatchLayout
+from .geometry import MergeGeometry, footprint_box, merge_geometry
 
 __all__ = ["merge_patches", "MergedDepth", "Weight", "footprint_box", "DepthAccumulator", "clean_depth",
            "complete_patches"]
@@ -192,7 +192,7 @@ def merge_patches(
     (``layout_geometry.merge_geometry``) is cached per layout unless ``cache=False``; the pass itself keeps three
     (H, W) maps whatever N. Accumulates in float32 at least, whatever the input dtype.
 
-    ``align``: ``"none"``; ``"overlap"``, one scale per patch solved on the overlaps (``patchwrap.align``), the
+    ``align``: ``"none"``; ``"overlap"``, one scale per patch solved on the overlaps (``patchwrap.merging.align``), the
     patches' weighted mean keeping the metric scale; ``"anchor"``, the same with ``anchor`` (H, W), a full-image
     depth of the merge's kind (0 where unknown), fixing the global scale. The scales are in ``patch_scales``.
     """

@@ -12,7 +12,7 @@ Which images and which camera (``predict``): ``--manifest FILE`` (or a folder gi
 any model with its ``valid_mask``: the entry's ``source_camera``). Otherwise a folder's images are its picture files
 (single-channel 16-bit PNGs, depth maps, are skipped with a notice; ``--glob`` chooses files), and the camera is one
 of ``--K`` (one pinhole K for every image), ``--calib`` (a KITTI file, camera ``--camera NN``, or a JSON manifest
-looked up per image), ``--camera FILE`` (``patchwrap.camera_files.read_camera_file``: a patchwrap camera dict in
+looked up per image), ``--camera FILE`` (``patchwrap.cameras.files.read_camera_file``: a patchwrap camera dict in
 JSON/YAML, an OpenCV/ROS calibration, a KITTI-360 ``image_0x.yaml`` or a COLMAP ``cameras.txt`` with one camera) or
 ``--colmap cameras.txt:ID``; these four are exclusive. A camera file beside an image, ``<stem>.camera.json`` or
 ``<stem>.camera.yaml`` / ``.yml`` (any form ``--camera`` reads), is that image's camera and overrides the one of the
@@ -47,13 +47,13 @@ if TYPE_CHECKING:  # bound at run time by _load_heavy
     import numpy as np
     import torch
 
-    from .camera import Intrinsics, read_kitti_calibration
-    from .cameras import Camera, Pinhole
-    from .constraints import InputConstraints
-    from .io import write_depth_png, write_image, write_json, write_npy
-    from .manifest import ManifestEntry
-    from .validation import check_intrinsics_fit, check_layout_options
-    from .wrapper import PatchWrapper
+    from ..cameras import Camera, Pinhole
+    from ..cameras.intrinsics import Intrinsics, read_kitti_calibration
+    from ..data.io import write_depth_png, write_image, write_json, write_npy
+    from ..data.manifest import ManifestEntry
+    from ..model.constraints import InputConstraints
+    from ..validation import check_intrinsics_fit, check_layout_options
+    from ..wrapper import PatchWrapper
 
 __all__ = ["main", "load_factory", "read_calibration", "UsageError", "MissingInputError"]
 
@@ -62,11 +62,11 @@ DEMO_HFOV_DEG = 100.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 #: A camera file beside an image: ``<stem>.camera.json`` (or .yaml / .yml) is the camera of ``<stem>.<ext>``.
 CAMERA_SIDECAR_SUFFIXES = (".camera.json", ".camera.yaml", ".camera.yml")
-#: ``--undistort-fov`` default: ``patchwrap.fov.DEFAULT_UNDISTORT_FOV`` (not imported here: it would import torch).
+#: ``--undistort-fov`` default: ``patchwrap.planning.fov.DEFAULT_UNDISTORT_FOV`` (not imported here: it would import torch).
 UNDISTORT_FOV_DEG = 120.0
 DEMO_CAMERAS = ("pinhole", "fisheye", "panorama")
 DEPTH_KIND_WORDS = {"z": "z-depth", "distance": "distance along each ray"}
-#: ``--padding`` default of non-pinhole cameras: ``patchwrap.fov.DEFAULT_FOV_PADDING`` (shown in the help only).
+#: ``--padding`` default of non-pinhole cameras: ``patchwrap.planning.fov.DEFAULT_FOV_PADDING`` (shown in the help only).
 FOV_PADDING = 0.25
 DESCRIPTION = ("patchwrap: camera-consistent patch-based inference for monocular metric depth models. "
                "Run a depth model patch by patch on images (predict), score full / crop / warp on a data set (eval), "
@@ -80,18 +80,18 @@ def _load_heavy() -> None:
     import numpy
     import torch as _torch
 
-    from .camera import Intrinsics as _Intrinsics
-    from .camera import read_kitti_calibration as _read_kitti_calibration
-    from .cameras import Camera as _Camera
-    from .cameras import Pinhole as _Pinhole
-    from .constraints import InputConstraints as _InputConstraints
-    from .io import write_depth_png as _write_depth_png
-    from .io import write_image as _write_image
-    from .io import write_json as _write_json
-    from .io import write_npy as _write_npy
-    from .validation import check_intrinsics_fit as _check_intrinsics_fit
-    from .validation import check_layout_options as _check_layout_options
-    from .wrapper import PatchWrapper as _PatchWrapper
+    from ..cameras import Camera as _Camera
+    from ..cameras import Pinhole as _Pinhole
+    from ..cameras.intrinsics import Intrinsics as _Intrinsics
+    from ..cameras.intrinsics import read_kitti_calibration as _read_kitti_calibration
+    from ..data.io import write_depth_png as _write_depth_png
+    from ..data.io import write_image as _write_image
+    from ..data.io import write_json as _write_json
+    from ..data.io import write_npy as _write_npy
+    from ..model.constraints import InputConstraints as _InputConstraints
+    from ..validation import check_intrinsics_fit as _check_intrinsics_fit
+    from ..validation import check_layout_options as _check_layout_options
+    from ..wrapper import PatchWrapper as _PatchWrapper
 
     globals().update(np=numpy, torch=_torch, Intrinsics=_Intrinsics, read_kitti_calibration=_read_kitti_calibration,
                      Camera=_Camera, Pinhole=_Pinhole, InputConstraints=_InputConstraints,
@@ -146,7 +146,7 @@ def load_factory(spec: str) -> Any:
     The current directory is put on the import path first (as ``python -m`` does), so ``--model mymod:build``
     finds ``./mymod.py``. A spec that does not name an importable callable raises ``UsageError``; errors of the
     factory itself propagate."""
-    from .registry import import_object
+    from ..model.registry import import_object
 
     cwd = os.getcwd()
     if cwd not in sys.path and "" not in sys.path:
@@ -272,7 +272,7 @@ def _kitti_cameras(path: Path) -> list[str]:
 
 def _json_calibration(path: Path) -> Any:
     """A ``--calib`` JSON: a dict / bare 3x3 -> K (3, 3); a list -> a validated manifest (with its folder)."""
-    from .manifest import ManifestError, read_manifest
+    from ..data.manifest import ManifestError, read_manifest
 
     try:
         data = json.loads(path.read_text())
@@ -314,7 +314,7 @@ def _single_K(entries: Sequence[ManifestEntry], path: Path, why: str) -> np.ndar
 
 
 def _entry_K(entry: ManifestEntry, where: str) -> np.ndarray:
-    from .manifest import UnsupportedCameraError
+    from ..data.manifest import UnsupportedCameraError
 
     try:
         return entry.pinhole_K()
@@ -324,7 +324,7 @@ def _entry_K(entry: ManifestEntry, where: str) -> np.ndarray:
 
 def read_calibration(path: Path, camera: str = "02") -> np.ndarray:
     """One K from a ``--calib`` file: KITTI ``calib_cam_to_cam.txt`` (``P_rect_<camera>``) or KITTI object
-    calibration (``P<camera>:``) through ``patchwrap.camera.read_kitti_calibration``, or JSON with ``"K"`` (a dict,
+    calibration (``P<camera>:``) through ``patchwrap.cameras.intrinsics.read_kitti_calibration``, or JSON with ``"K"`` (a dict,
     or a manifest whose entries all share one K). A file holding several cameras without the one asked for, a
     manifest with different K, or any other problem with the file raises ``UsageError``."""
     _load_heavy()
@@ -586,7 +586,7 @@ EVAL_METHODS = ("full", "crop", "warp", "undistort")
 
 def _has_other_cameras(data: Path) -> bool:
     """Whether a data set's manifest holds a camera that is not pinhole (what ``--methods`` defaults on)."""
-    from .manifest import ManifestError, read_manifest
+    from ..data.manifest import ManifestError, read_manifest
 
     path = Path(data)
     try:
@@ -653,7 +653,7 @@ def _checkpoints(text: Optional[str], methods: Sequence[str]) -> dict[str, Optio
 
 def _wrapper(args: argparse.Namespace) -> PatchWrapper:
     """The PatchWrapper the arguments describe; every argument is checked (``UsageError``) before the model is built."""
-    from .registry import get_adapter
+    from ..model.registry import get_adapter
 
     options = dict(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches, focal=args.focal,
                    rows=args.rows, padding=args.padding, rotation=args.rotation, batch_size=args.batch_size,
@@ -717,7 +717,7 @@ def _read_jobs(files: Sequence[tuple[str, Path, Any, str]]) -> Iterator[tuple[st
 
 
 def _load_manifest(path: Path, what: str) -> tuple[list[ManifestEntry], Path]:
-    from .manifest import ManifestError, read_manifest
+    from ..data.manifest import ManifestError, read_manifest
 
     try:
         manifest, root = read_manifest(path)
@@ -770,7 +770,7 @@ def _check_one_camera(args: argparse.Namespace, camera_file: Optional[Path]) -> 
 
 def _read_camera_arg(path: Path, what: str) -> Camera:
     """The camera of a camera file (``--camera FILE``, or the file beside an image), named ``what`` in errors."""
-    from .camera_files import read_camera_file
+    from ..cameras.files import read_camera_file
 
     try:
         return read_camera_file(path)
@@ -782,7 +782,7 @@ def _read_camera_arg(path: Path, what: str) -> Camera:
 
 
 def _read_colmap_arg(spec: str) -> Camera:
-    from .camera_files import read_colmap_camera
+    from ..cameras.files import read_colmap_camera
 
     try:
         return read_colmap_camera(spec)
@@ -938,7 +938,7 @@ def run_predict(args: argparse.Namespace) -> dict:
     if args.demo == bool(args.images or args.manifest is not None):
         raise UsageError("give image files or folders (or --manifest), or --demo (not both)")
     if args.demo:
-        from .synthetic import demo_camera, render_scene
+        from ..synthetic import demo_camera, render_scene
 
         if args.calib is not None:
             raise UsageError("--demo renders its own scene: give its camera with --K, --camera FILE or --colmap, "
@@ -1003,7 +1003,7 @@ def run_predict(args: argparse.Namespace) -> dict:
 
 def list_adapter_rows() -> list[tuple[str, str, str]]:
     """(name, first docstring line, default constraints) of every registered adapter."""
-    from .registry import get_adapter, list_adapters, plugin_errors
+    from ..model.registry import get_adapter, list_adapters, plugin_errors
 
     rows = []
     for name in list_adapters():

@@ -10,25 +10,21 @@ Convention: source pixels with integer centres; camera frame x right, y down, z 
 
 from __future__ import annotations
 
-import hashlib
-from collections.abc import Hashable
 from typing import TYPE_CHECKING, Literal, Optional
 
 import numpy as np
 import torch
 
-from .cameras import Camera
-from .geometry import pixel_grid, pixel_rays
+from ..cameras import Camera
+from ..planning.geometry import pixel_grid, pixel_rays
 
 if TYPE_CHECKING:
-    from .patch_camera import PatchLayout
+    from ..planning.patch import PatchLayout
 
-__all__ = ["DepthKind", "DEPTH_KINDS", "default_depth_kind", "depth_kind_factor", "point_map",
-           "camera_cache_key"]
+__all__ = ["DepthKind", "DEPTH_KINDS", "default_depth_kind", "depth_kind_factor", "point_map"]
 
 DepthKind = Literal["z", "distance"]
 DEPTH_KINDS = ("z", "distance")
-_INTRINSICS = ("fx", "fy", "cx", "cy")
 
 
 def default_depth_kind(layout: PatchLayout) -> DepthKind:
@@ -51,7 +47,7 @@ def depth_kind_factor(layout: PatchLayout, kind: DepthKind, device=None
     distance is z ||K^-1 p|| along that pinhole's rays, as the model believed; z is then taken along the
     camera's true rays.
     """
-    from .ray_maps import source_rays, source_valid
+    from ..sampling.rays import source_rays, source_valid
 
     if kind not in DEPTH_KINDS:
         raise ValueError(f"depth_kind must be 'z' or 'distance', got {kind!r}")
@@ -83,19 +79,3 @@ def point_map(depth: torch.Tensor, valid: torch.Tensor, camera: Camera, kind: De
         d = d / torch.where(ok, rz, torch.ones_like(rz))
     ok = ok & valid.bool()
     return torch.where(ok[..., None], rays * d[..., None], 0.0).float()
-
-
-def camera_cache_key(camera: Camera) -> tuple[Hashable, tuple[np.ndarray, ...]]:
-    """(exact part, float arrays) of a camera for ``ToleranceCache``: the model, size, parameter names and a
-    hash of the mask are exact; focal lengths and principal point are one array, the other parameters (xi,
-    distortion, max_angle, a window) another, so each is compared relative to its own scale."""
-    d = camera.to_dict()
-    mask = camera.mask
-    digest = None if mask is None else hashlib.blake2b(np.packbits(np.asarray(mask, bool)).tobytes() +
-                                                       str(np.shape(mask)).encode(), digest_size=16).hexdigest()
-    numeric = {k: float(v) for k, v in d.items() if k not in ("model", "width", "height") and
-               isinstance(v, (int, float)) and not isinstance(v, bool)}
-    intrinsics = [k for k in _INTRINSICS if k in numeric]
-    others = sorted(k for k in numeric if k not in intrinsics)
-    exact = (d["model"], camera.width, camera.height, tuple(intrinsics), tuple(others), digest)
-    return exact, (np.array([numeric[k] for k in intrinsics]), np.array([numeric[k] for k in others]))

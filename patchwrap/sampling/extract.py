@@ -15,10 +15,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .geometry import pixel_grid, pixel_rays
-from .layout_geometry import SamplingGeometry, _crop_overlap, _homography_points, sampling_geometry
-from .patch_camera import PatchLayout
-from .ray_maps import patch_source_points, source_rays
+from ..planning.geometry import pixel_grid, pixel_rays
+from ..planning.patch import PatchLayout
+from .geometry import SamplingGeometry, _crop_overlap, _homography_points, sampling_geometry
+from .rays import patch_source_points, source_rays
 
 __all__ = [
     "extract_patches",

@@ -25,7 +25,7 @@ ENTRY_POINT_GROUP = "patchwrap.adapters"
 
 #: patchwrap's own adapters: name -> ``module:Class``, imported on first use (no entry point needed).
 BUILTIN_ADAPTERS = {
-    "callable": "patchwrap.adapter:CallableAdapter",
+    "callable": "patchwrap.model.adapter:CallableAdapter",
     "metric3d": "patchwrap.adapters.metric3d:Metric3DAdapter",
     "unidepth": "patchwrap.adapters.unidepth:UniDepthAdapter",
     "newcrfs": "patchwrap.adapters.newcrfs:NeWCRFsAdapter",

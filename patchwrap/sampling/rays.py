@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from .geometry import patch_pixel_rays
+from ..planning.geometry import patch_pixel_rays
 
 if TYPE_CHECKING:
-    from .patch_camera import PatchLayout
+    from ..planning.patch import PatchLayout
 
 __all__ = ["source_rays", "source_valid", "patch_source_points", "patch_boxes"]
 

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import yaml
 
-from patchwrap.cameras import Camera, camera_from_dict
+from .models import Camera, camera_from_dict
 
 __all__ = [
     "COLMAP_MODELS",

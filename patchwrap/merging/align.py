@@ -25,7 +25,7 @@ from typing import Literal, Optional
 import numpy as np
 import torch
 
-from .layout_geometry import MergeGeometry
+from .geometry import MergeGeometry
 
 __all__ = ["Align", "ALIGN_MODES", "PatchScales", "overlap_log_ratios", "anchor_log_ratios", "solve_patch_scales",
            "anchor_offsets", "align_patches"]
