@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import sys
 import warnings
 from collections.abc import Callable, Iterator
@@ -27,6 +28,8 @@ import torch
 import patchwrap as pw
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+#: Where the arrays of each case are kept, to say how much a moved case moved (``record`` and ``check`` subfolders).
+STORE = Path(os.environ.get("PATCHWRAP_FINGERPRINT_DIR", "/tmp/patchwrap-fingerprint"))
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -379,17 +382,17 @@ def main(argv: list[str]) -> int:
         return 2
     path = Path(argv[1])
     if argv[0] == "record":
-        result = run(Path("/tmp/patchwrap-fingerprint/record"))
+        result = run(STORE / "record")
         path.write_text(json.dumps(result, indent=1) + "\n")
         print(f"{len(result)} cases recorded in {path}")
         return 0
     reference = json.loads(path.read_text())
-    result = run(Path("/tmp/patchwrap-fingerprint/check"))
+    result = run(STORE / "check")
     moved = [k for k in reference if result.get(k, {}).get("sha256") != reference[k]["sha256"]]
     missing = sorted(set(reference) ^ set(result))
     for k in moved:
-        old = Path("/tmp/patchwrap-fingerprint/record") / (k.replace("/", "__") + ".npz")
-        new = Path("/tmp/patchwrap-fingerprint/check") / (k.replace("/", "__") + ".npz")
+        old = STORE / "record" / (k.replace("/", "__") + ".npz")
+        new = STORE / "check" / (k.replace("/", "__") + ".npz")
         why = _largest_change(old, new) if old.exists() and new.exists() else "no recorded arrays to compare"
         print(f"MOVED {k}: {why}")
     print(f"{len(reference) - len(moved)} of {len(reference)} cases bitwise identical; "
