@@ -10,7 +10,7 @@ import torch
 
 from .cameras.intrinsics import Intrinsics
 from .model.constraints import InputConstraints
-from .planning.fov import DEFAULT_FOV_PADDING
+from .options import DEFAULT_FOV_PADDING, METHODS, ROTATIONS, check_choice, check_max_patch_pixels, check_size
 
 __all__ = [
     "check_intrinsics",
@@ -26,8 +26,6 @@ __all__ = [
     "ROTATIONS",
 ]
 
-METHODS = ("warp", "crop", "full", "undistort")
-ROTATIONS = ("upright", "paper")
 
 
 def check_intrinsics(K: Any, name: str = "K") -> np.ndarray:
@@ -56,15 +54,6 @@ def check_intrinsics_fit(K: np.ndarray, image_size: tuple[int, int], name: str =
             raise ValueError(f"{name} does not match an image of {W} x {H} (W x H): {axis} = {c:.1f} lies outside "
                              f"[-0.5, {side}-0.5] = [-0.5, {extent - 0.5:g}]; give the K of this image (a resized or "
                              "cropped image needs Intrinsics.scaled / .cropped)")
-
-
-def check_max_patch_pixels(value: Any, name: str = "max_patch_pixels") -> Any:
-    """``"auto"``, None (no bound) or a positive pixel count."""
-    if value is None or value == "auto":
-        return value
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be 'auto', None (no bound) or a positive pixel count, got {value!r}")
-    return int(value)
 
 
 def check_intrinsics_batch(K: Any, batch: int, name: str = "K") -> list[np.ndarray]:
@@ -96,24 +85,6 @@ def _to_numpy(K: Any, name: str) -> np.ndarray:
         raise TypeError(f"{name} must be a numeric 3x3 matrix (array, tensor, nested list) or an Intrinsics, "
                         f"got {type(K).__name__}") from None
     return M
-
-
-def check_size(size: Any, name: str) -> tuple[int, int]:
-    """An (h, w) pair of positive integers."""
-    try:
-        h, w = size
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be an (h, w) pair of positive integers, got {size!r}") from None
-    for v in (h, w):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{name} must be an (h, w) pair of positive integers, got {size!r}")
-    return int(h), int(w)
-
-
-def check_choice(value: Any, options: tuple[str, ...], name: str) -> str:
-    if not isinstance(value, str) or value not in options:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
-    return value
 
 
 def check_layout_args(

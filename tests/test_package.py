@@ -9,6 +9,7 @@ from __future__ import annotations
 import ast
 import os
 import re
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -71,17 +72,25 @@ def test_configs_and_readme_name_only_patchwrap_modules():
     assert not bad, bad
 
 
-def test_core_imports_nothing_above_it():
-    """No module of ``patchwrap/`` imports the adapters, evals or finetune; the CLI only inside functions."""
-    bad = []
-    for module, path in project_modules().items():
-        if module.startswith(ABOVE_CORE):
-            continue
-        lazy_ok = module == "patchwrap.cli"
-        for name, line in imports_of(module, path, top_level_only=lazy_ok):
-            if name.startswith(ABOVE_CORE):
-                bad.append(f"{module}:{line} imports {name}")
-    assert not bad, bad
+def _installed_layout(into: Path) -> Path:
+    """The four package folders copied as they install (adapters/ as patchwrap/adapters/, ...), sources only."""
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "demo_model", "configs")
+    shutil.copytree(ROOT / "patchwrap", into / "patchwrap", ignore=ignore)
+    for folder, package in FOLDERS.items():
+        if folder != "patchwrap":
+            shutil.copytree(ROOT / folder, into / Path(*package.split(".")), ignore=ignore)
+    return into
+
+
+def test_the_layers_hold(tmp_path):
+    """import-linter's contracts of pyproject.toml (``[tool.importlinter]``): the core's layers in pipeline order
+    with the plugin layers above them, no cycles in any package (lazy imports count), ``import patchwrap``
+    without torch."""
+    site = _installed_layout(tmp_path / "site")
+    out = subprocess.run([str(Path(sys.executable).with_name("lint-imports")), str(ROOT / "pyproject.toml")],
+                         capture_output=True, text=True, cwd=site, env={**os.environ, "PYTHONPATH": str(site)})
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+    assert "3 kept, 0 broken" in out.stdout, out.stdout[-2000:]
 
 
 def test_importing_and_running_the_core_loads_nothing_above_it():
@@ -93,31 +102,6 @@ def test_importing_and_running_the_core_loads_nothing_above_it():
             "'patchwrap.finetune'))))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "[]", out.stdout
-
-
-def test_imports_have_no_cycles():
-    """Module-level and lazy (in-function) imports alike: a lazy cycle is still a cycle of the design."""
-    modules = project_modules()
-    graph = {m: {n for n, _ in imports_of(m, p, top_level_only=False) if n in modules and n != m}
-             for m, p in modules.items()}
-    for m in graph:  # importing a package runs its __init__: an import of patchwrap.x goes through patchwrap
-        graph[m] = {n for n in graph[m] if not (m.startswith(n + ".") and n in FOLDERS.values())}
-    cycles = []
-    state: dict[str, int] = {}
-
-    def visit(node: str, stack: list[str]) -> None:
-        state[node] = 1
-        for nxt in sorted(graph[node]):
-            if state.get(nxt) == 1:
-                cycles.append(stack[stack.index(nxt):] + [nxt])
-            elif nxt not in state:
-                visit(nxt, stack + [nxt])
-        state[node] = 2
-
-    for m in sorted(graph):
-        if m not in state:
-            visit(m, [m])
-    assert not cycles, cycles
 
 
 def test_family_adapters_never_resize_or_rescale_depth():

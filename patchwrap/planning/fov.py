@@ -32,6 +32,7 @@ import numpy as np
 
 from ..cameras import Camera
 from ..model.constraints import InputConstraints
+from ..options import DEFAULT_FOV_PADDING, DEFAULT_UNDISTORT_FOV
 from .geometry import DEFAULT_DOWN, patch_border_points, patch_intrinsics, rotations_toward_rays, rotations_z
 from .patch import PatchCamera, PatchLayout
 
@@ -39,9 +40,6 @@ __all__ = ["plan_fov_layout", "make_ray_patch", "admissible_directions", "fov_co
            "candidate_directions", "DEFAULT_FOV_TARGET",
            "DEFAULT_UNDISTORT_FOV", "DEFAULT_FOV_PADDING"]
 
-#: ``padding=None`` of a non-pinhole source: a patch may reach this far past the image circle (at padding 0 the
-#: rectangles cannot follow a fisheye's round edge: 94% of the KITTI-360 frame's valid pixels, 99% at 0.25).
-DEFAULT_FOV_PADDING = 0.25
 #: The greedy placement stops once this share of the valid source pixels is seen.
 DEFAULT_FOV_TARGET = 0.995
 #: ... or once the best patch adds less than this share.
@@ -64,8 +62,6 @@ _TILE = 8
 _BLAS_SERIAL = 65536 * 4
 #: Slack of the tile test (unit-vector units): above float32's rounding of the exact test.
 _TILE_SLACK = 1e-5
-#: ``method="undistort"``: the field of view of the one rectified view (the usual workaround).
-DEFAULT_UNDISTORT_FOV = 120.0
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,153 @@
+"""The options of a plan and of a prediction, each name and value written once, validated once (torch-free).
+
+The string options are ``Literal`` types; where a tuple of their values is needed it is ``typing.get_args`` of
+the type, so a value is never spelled twice. ``PlanOptions`` holds what a layout is planned from besides the
+image size, the camera and the model's constraints: it is built (and checked) once, at the public boundary
+(``plan_layout``, ``PatchWrapper``, the CLI, the training data set), and passed down as it is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal, Optional, Union, get_args
+
+if TYPE_CHECKING:
+    from .model.constraints import InputConstraints
+
+__all__ = ["Method", "Rotation", "Align", "DepthKind", "InvalidDepth", "METHODS", "ROTATIONS", "ALIGN_MODES",
+           "DEPTH_KINDS", "DEFAULT_DOWN", "DEFAULT_FOV_PADDING", "DEFAULT_UNDISTORT_FOV", "PlanOptions",
+           "check_choice", "check_size", "check_max_patch_pixels"]
+
+#: How patches are taken: rotated patch cameras (the seed paper's method), integer crops, the whole image, or one
+#: rectified pinhole view of a non-pinhole source.
+Method = Literal["warp", "crop", "full", "undistort"]
+#: How a pinhole source's patch camera is turned toward its centre: yaw then pitch (no roll), or the paper's order.
+Rotation = Literal["upright", "paper"]
+#: Per-patch scale alignment before the merge.
+Align = Literal["none", "overlap", "anchor"]
+#: What a depth value measures: z-depth, or the distance along the pixel's ray.
+DepthKind = Literal["z", "distance"]
+#: What to do with non-finite or non-positive model depth.
+InvalidDepth = Literal["raise", "mask"]
+
+METHODS: tuple[str, ...] = get_args(Method)
+ROTATIONS: tuple[str, ...] = get_args(Rotation)
+ALIGN_MODES: tuple[str, ...] = get_args(Align)
+DEPTH_KINDS: tuple[str, ...] = get_args(DepthKind)
+
+#: The source-frame "down" direction patches stand upright about: the camera's +y axis (gravity unknown).
+DEFAULT_DOWN = (0.0, 1.0, 0.0)
+#: The largest share of a patch allowed off a non-pinhole camera's valid pixels (pinhole sources: 0): at padding 0
+#: rectangles cannot follow a fisheye's round edge (94% of the KITTI-360 frame's valid pixels, 99% at 0.25).
+DEFAULT_FOV_PADDING = 0.25
+#: The field of view, degrees, of the one rectified view of ``method="undistort"`` (the usual workaround).
+DEFAULT_UNDISTORT_FOV = 120.0
+
+
+def check_choice(value: Any, options: tuple[str, ...], name: str) -> str:
+    """``value`` if it is one of ``options``, else a ValueError naming ``name`` and the choices."""
+    if not isinstance(value, str) or value not in options:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
+    return value
+
+
+def check_size(size: Any, name: str) -> tuple[int, int]:
+    """An (h, w) pair of positive integers."""
+    try:
+        h, w = size
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be an (h, w) pair of positive integers, got {size!r}") from None
+    for v in (h, w):
+        if isinstance(v, bool) or not _is_int(v) or v < 1:
+            raise ValueError(f"{name} must be an (h, w) pair of positive integers, got {size!r}")
+    return int(h), int(w)
+
+
+def check_max_patch_pixels(value: Any, name: str = "max_patch_pixels") -> Any:
+    """``"auto"``, None (no bound) or a positive pixel count."""
+    if value is None or value == "auto":
+        return value
+    if isinstance(value, bool) or not _is_int(value) or value < 1:
+        raise ValueError(f"{name} must be 'auto', None (no bound) or a positive pixel count, got {value!r}")
+    return int(value)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) or type(v).__module__ == "numpy" and hasattr(v, "dtype") and v.dtype.kind in "iu"
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """What a layout is planned from besides the image size, the camera and the model's constraints.
+
+    ``method``: see ``Method``; ``patch_size`` (h, w) or None (the planner chooses); ``num_patches`` per row or
+    None; ``focal`` the patch focal f' or None; ``rows`` of patch centres (pinhole sources); ``padding`` the
+    largest share of a patch outside the image (pinhole: default 0) or off the camera's valid pixels (other
+    cameras: default ``DEFAULT_FOV_PADDING``); ``rotation`` (pinhole sources); ``max_patch_pixels`` the bound on a
+    planned patch (``"auto"``: the constraints' pixel budget, else 0.5 Mpx with a note; None lifts it); ``down``
+    the source-frame direction patches of non-pinhole sources stand upright about; ``undistort_fov`` degrees.
+
+    Build it with ``PlanOptions.create(...)``, which checks every value and names the argument at fault.
+    """
+
+    method: Method = "warp"
+    patch_size: Optional[tuple[int, int]] = None
+    num_patches: Optional[int] = None
+    focal: Optional[float] = None
+    rows: int = 1
+    padding: Optional[float] = None
+    rotation: Rotation = "upright"
+    max_patch_pixels: Union[int, Literal["auto"], None] = "auto"
+    down: tuple[float, float, float] = DEFAULT_DOWN
+    undistort_fov: float = DEFAULT_UNDISTORT_FOV
+
+    @classmethod
+    def create(cls, *, method: Any = "warp", patch_size: Any = None, num_patches: Any = None, focal: Any = None,
+               rows: Any = 1, padding: Any = None, rotation: Any = "upright", max_patch_pixels: Any = "auto",
+               down: Any = DEFAULT_DOWN, undistort_fov: Any = DEFAULT_UNDISTORT_FOV) -> PlanOptions:
+        """Checked and normalised options: a ValueError or TypeError names the argument and the expected form."""
+        check_choice(method, METHODS, "method")
+        check_choice(rotation, ROTATIONS, "rotation")
+        if patch_size is not None:
+            patch_size = check_size(patch_size, "patch_size")
+        if num_patches is not None and (isinstance(num_patches, bool) or not _is_int(num_patches) or num_patches < 1):
+            raise ValueError(f"num_patches must be a positive integer or None, got {num_patches!r}")
+        if focal is not None:
+            if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
+                raise ValueError(f"focal must be a finite number > 0 or None, got {focal!r}")
+            if method == "crop":
+                raise ValueError("focal is refused with method='crop': a crop keeps the image focal (f' = f); "
+                                 "resize the image explicitly to change scale")
+        if isinstance(rows, bool) or not _is_int(rows) or rows < 1:
+            raise ValueError(f"rows must be a positive integer, got {rows!r}")
+        if padding is not None and (isinstance(padding, bool) or not isinstance(padding, (int, float))
+                                    or not (0.0 <= padding < 1.0)):
+            raise ValueError(f"padding must be a fraction in [0, 1) or None (0 for pinhole sources, "
+                             f"{DEFAULT_FOV_PADDING} for other cameras), got {padding!r}")
+        if method == "full" and any(v is not None for v in (patch_size, num_patches, focal)):
+            raise ValueError("method='full' runs the model on the whole image: patch_size, num_patches and focal "
+                             "must be None")
+        down = _check_down(down)
+        if isinstance(undistort_fov, bool) or not isinstance(undistort_fov, (int, float)) or not (
+                1.0 <= undistort_fov < 179.0):
+            raise ValueError(f"undistort_fov must be degrees in [1, 179), got {undistort_fov!r}")
+        return cls(method, patch_size, None if num_patches is None else int(num_patches), focal, int(rows), padding,
+                   rotation, check_max_patch_pixels(max_patch_pixels), down, float(undistort_fov))
+
+    def check_constraints(self, constraints: InputConstraints) -> None:
+        """Refuse a fixed ``patch_size`` that the model's constraints do not admit."""
+        if self.patch_size is not None:
+            problems = constraints.size_violations(self.patch_size)
+            if problems:
+                raise ValueError(f"patch_size {self.patch_size} breaks the model's constraints: {'; '.join(problems)}")
+
+
+def _check_down(down: Any) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in down)
+    except (TypeError, ValueError):
+        raise TypeError(f"down must be a 3-vector (gravity in the source frame), got {down!r}") from None
+    if len(v) != 3 or not all(math.isfinite(x) for x in v) or not any(v):
+        raise ValueError(f"down must be a finite non-zero 3-vector (gravity in the source frame), got {down!r}")
+    return v  # type: ignore[return-value]
