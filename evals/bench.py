@@ -299,7 +299,7 @@ def clear_planner_memo() -> None:
 
 
 def batch_for(patch: tuple[int, int]) -> int:
-    from patchwrap.wrapper import batch_patches
+    from patchwrap.run import batch_patches
 
     return batch_patches("auto", patch)
 
@@ -540,7 +540,7 @@ def section_network(args: argparse.Namespace) -> dict[str, Any]:
 @contextmanager
 def recorded_alignment() -> Iterator[list[tuple[Any, torch.Tensor, Optional[torch.Tensor]]]]:
     """Within it, every ``align_patches`` call of ``predict`` also records its (geometry, depths, anchor)."""
-    from patchwrap import wrapper as wrapper_module
+    from patchwrap import run as wrapper_module
 
     calls: list[tuple[Any, torch.Tensor, Optional[torch.Tensor]]] = []
     original = wrapper_module.align_patches

@@ -47,7 +47,7 @@ _EXPORTS = {
     "MergedDepth": "merging.merge",
     "PatchWrapper": "wrapper",
     "DepthPrediction": "wrapper",
-    "predict_patches": "wrapper",
+    "predict_patches": "run",
     "DepthAdapter": "model.adapter",
     "TrainOutput": "model.adapter",
     "CallableAdapter": "model.adapter",
@@ -110,5 +110,6 @@ if TYPE_CHECKING:
     from .model.adapter import CallableAdapter, DepthAdapter, TrainOutput
     from .model.constraints import InputConstraints
     from .planning.layout import PatchCamera, PatchLayout, coverage_mask, make_patch, plan_layout
+    from .run import predict_patches
     from .sampling.extract import DepthPatches, extract_depth, extract_patches, patch_valid_mask
-    from .wrapper import DepthPrediction, PatchWrapper, predict_patches
+    from .wrapper import DepthPrediction, PatchWrapper

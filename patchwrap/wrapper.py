@@ -1,115 +1,37 @@
 """``PatchWrapper(model).predict(image, K)``: plan, extract, predict per patch, re-project and merge.
 
-``predict_patches`` does the work on normalised inputs; ``PatchWrapper`` validates its settings
-once, plans from the model's current constraints, caches layouts per (image size, constraints, K
-within a tolerance; ``patchwrap.cache``) and converts inputs and outputs (numpy in, numpy out).
+``PatchWrapper`` is the facade: it validates its settings once (``patchwrap.run.WrapperSettings``), plans from the
+model's current constraints, caches layouts per (image size, constraints, camera within a tolerance;
+``patchwrap.cache``), runs the loop (``patchwrap.run.predict_patches``) and converts inputs and outputs (numpy in,
+numpy out).
 """
 
 from __future__ import annotations
 
 import inspect
 import math
-import os
-import sys
 import threading
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Optional, Union
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .cache import ToleranceCache
 from .cameras import Camera, camera_cache_key
-from .merging.align import Align, PatchScales, align_patches
+from .merging.align import Align, PatchScales
 from .merging.depth_kinds import DepthKind, default_depth_kind, point_map
-from .merging.geometry import merge_geometry
-from .merging.merge import DepthAccumulator, MergedDepth, Weight, clean_depth, complete_patches
-from .model.adapter import CallableAdapter, PatchModel, as_patch_model, model_device
+from .merging.merge import MergedDepth, Weight
+from .model.adapter import CallableAdapter, as_patch_model, model_device
 from .model.constraints import InputConstraints
-from .model.model_input import plan_model_input
 from .planning.fov import DEFAULT_UNDISTORT_FOV
 from .planning.geometry import DEFAULT_DOWN, Rotation
-from .planning.layout import Method, PatchLayout, _plan_layout, input_scale
-from .sampling.extract import fill_values, sample_patches, source_for_sampling
-from .sampling.geometry import sampling_geometry
-from .validation import check_cameras_batch, check_image, check_image_range, check_layout_options, check_max_patch_pixels
+from .planning.layout import Method, PatchLayout, _plan_layout
+from .run import WrapperSettings, predict_patches, warn_user
+from .validation import check_cameras_batch, check_image, check_layout_options
 
-__all__ = ["PatchWrapper", "DepthPrediction", "WrapperSettings", "predict_patches", "as_patch_model",
-           "DEFAULT_BATCH_PIXELS", "batch_patches"]
-
-#: ``batch_size="auto"``: patches per model call such that a call holds at most this many input pixels
-#: (at least one patch): 2 Mpx, e.g. 3 Metric3D inputs of 616x1064 or 4 NeWCRFs inputs of 352x1216.
-DEFAULT_BATCH_PIXELS = 2_000_000
-
-_HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def _warn(message: str, category: type[Warning]) -> None:
-    """warnings.warn pointing at the first caller outside patchwrap's core (the user's call)."""
-    frame, level = sys._getframe(0), 1
-    while frame is not None and os.path.dirname(os.path.abspath(frame.f_code.co_filename)) == _HERE:
-        frame, level = frame.f_back, level + 1
-    warnings.warn(message, category, stacklevel=level)
-
-
-def batch_patches(batch_size: Union[int, str], input_size: tuple[int, int]) -> int:
-    """Patches per model call: ``batch_size``, or for ``"auto"`` as many inputs of ``input_size`` as fit in
-    DEFAULT_BATCH_PIXELS (at least 1)."""
-    if batch_size == "auto":
-        return max(1, DEFAULT_BATCH_PIXELS // (input_size[0] * input_size[1]))
-    return int(batch_size)
-
-
-class WrapperSettings(BaseModel):
-    """Settings of a PatchWrapper, validated once when it is built."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
-
-    method: Method = "warp"
-    patch_size: Optional[tuple[int, int]] = None
-    num_patches: Optional[int] = Field(None, ge=1)
-    focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
-    rows: int = Field(1, ge=1)
-    padding: Optional[float] = Field(None, ge=0.0, lt=1.0)
-    rotation: Rotation = "upright"
-    batch_size: Union[Literal["auto"], int] = "auto"
-    max_patch_pixels: Union[Literal["auto"], int, None] = "auto"
-    weight: Union[Literal["gaussian", "uniform"], Callable] = "gaussian"
-    dtype: Optional[Literal["float32", "float16", "bfloat16"]] = None
-    invalid_depth: Literal["raise", "mask"] = "raise"
-    align: Align = "none"
-    depth_kind: Optional[DepthKind] = None
-    down: tuple[float, float, float] = DEFAULT_DOWN
-    undistort_fov: float = Field(DEFAULT_UNDISTORT_FOV, ge=1.0, lt=179.0)
-
-    @field_validator("down")
-    @classmethod
-    def _down(cls, v):
-        if not all(math.isfinite(x) for x in v) or not any(v):
-            raise ValueError(f"down must be a finite non-zero 3-vector (gravity in the source frame), got {v!r}")
-        return v
-
-    @field_validator("batch_size")
-    @classmethod
-    def _batch(cls, v):
-        if v != "auto" and (isinstance(v, bool) or v < 1):
-            raise ValueError(f"batch_size must be 'auto' or a positive integer, got {v!r}")
-        return v
-
-    @field_validator("max_patch_pixels")
-    @classmethod
-    def _max_pixels(cls, v):
-        return check_max_patch_pixels(v)
-
-    @field_validator("patch_size")
-    @classmethod
-    def _positive(cls, v):
-        if v is not None and (v[0] < 1 or v[1] < 1):
-            raise ValueError(f"patch_size must be (h, w) with positive sides, got {v}")
-        return v
+__all__ = ["PatchWrapper", "DepthPrediction"]
 
 
 @dataclass
@@ -140,141 +62,6 @@ class DepthPrediction:
         return out.numpy() if isinstance(self.depth, np.ndarray) else out.to(self.depth.device)
 
 
-def _split_output(out: Any, b: int, size: tuple[int, int],
-                  any_size: bool = False) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
-    """The model's depth and confidence as (b, h, w) float32 maps; ``any_size``: the constraints let the
-    output have another size than the input (``output_resize``)."""
-    conf = None
-    if isinstance(out, dict):
-        if "depth" not in out:
-            raise ValueError(f"model returned a dict without 'depth' (keys: {sorted(out)})")
-        conf = out.get("confidence")
-        out = out["depth"]
-    if not isinstance(out, torch.Tensor):
-        raise TypeError(f"model must return a tensor (b, h, w) / (b, 1, h, w) or a dict with 'depth', got {type(out).__name__}")
-
-    def shaped(t: torch.Tensor, what: str) -> torch.Tensor:
-        if t.ndim == 4 and t.shape[1] == 1:
-            t = t[:, 0]
-        if t.ndim == 3 and t.shape[0] == b and any_size:
-            return t.float()
-        if tuple(t.shape) != (b, *size):
-            raise ValueError(f"model {what} must be ({b}, {size[0]}, {size[1]}) or ({b}, 1, {size[0]}, {size[1]}) "
-                             f"for an input of ({b}, 3, {size[0]}, {size[1]}), got {tuple(t.shape)}")
-        return t.float()
-
-    return shaped(out, "depth"), None if conf is None else shaped(conf, "confidence")
-
-
-def _input_scale(layout: PatchLayout, constraints: InputConstraints) -> float:
-    return input_scale(layout.method, layout.K, constraints)
-
-
-def predict_patches(
-    model: PatchModel,
-    images: Union[torch.Tensor, Sequence[torch.Tensor]],
-    layouts: Sequence[PatchLayout],
-    *,
-    constraints: InputConstraints,
-    settings: WrapperSettings,
-    device: torch.device,
-    on_masked: Optional[Callable[[int], None]] = None,
-    depth_kind: Optional[DepthKind] = None,
-    cache: bool = True,
-    image_range: Optional[torch.Tensor] = None,
-    anchors: Optional[Sequence[Optional[torch.Tensor]]] = None,
-) -> list[MergedDepth]:
-    """Run ``model`` on every patch of ``layouts`` (one per image of ``images``: (B, 3, H, W), or B (3, H, W) tensors
-    of any sizes) and merge.
-
-    The merged depth is of kind ``depth_kind`` (default: the source camera's, "z" for pinhole and OpenCV
-    sources, "distance" for fisheyes and panoramas; ``depth_kinds.depth_kind_factor``).
-
-    Patches of all images go through the model in batches of ``settings.batch_size`` (``"auto"``:
-    ``batch_patches``), a batch mixing images where it spans several: each batch is sampled with the cached
-    geometry (``layout_geometry``, unless ``cache=False``), run, checked, cropped/resized back to the patch
-    (``plan_model_input``) and streamed into each image's ``DepthAccumulator``, so memory holds one batch of
-    patches whatever their number. The finite/positive check of the model's depth is read once, at the end (one
-    host synchronisation on CUDA), with ``image_range`` (the float images' (min, max) on the device, left
-    unchecked by ``check_image(check_range=False)``) when given. With ``invalid_depth="mask"``, ``on_masked(n)``
-    hears of the masked pixels (default: a warning).
-
-    With ``settings.align`` other than ``"none"`` the patches of an image are held until all are predicted, scaled
-    per patch (``patchwrap.merging.align``; ``anchors``: per image an (H, W) full-image depth of the merge's kind for
-    ``"anchor"``) and merged; the scales are in ``MergedDepth.patch_scales``.
-    """
-    groups: dict[tuple[tuple[int, int], float, bool], list[int]] = {}
-    for b, lay in enumerate(layouts):
-        wrap = lay.is_ray and lay.source_camera.wraps
-        groups.setdefault((lay.patch_size, _input_scale(lay, constraints), wrap), []).append(b)
-    results: list[Optional[MergedDepth]] = [None] * len(layouts)
-    amp_dtype = {"float16": torch.float16, "bfloat16": torch.bfloat16}.get(settings.dtype or "float32")
-    n_bad = torch.zeros((), dtype=torch.int64, device=device)
-    for (size, scale, wrap), members in groups.items():
-        crop = all(layouts[b].patches[0].is_crop for b in members)
-        source = [images[b].to(device) if crop else source_for_sampling(images[b][None].to(device), torch.float32,
-                                                                        wrap)[0] for b in members]
-        fill = fill_values(constraints.pad_value, source[0].shape[0], torch.float32, device)
-        sampling = [sampling_geometry(layouts[b], device, cache=cache) for b in members]
-        accumulators = [DepthAccumulator(merge_geometry(layouts[b], device, weight=settings.weight,
-                                                        depth_kind=depth_kind or default_depth_kind(layouts[b]),
-                                                        cache=cache)) for b in members]
-        tf = plan_model_input(size, constraints, scale)
-        step = batch_patches(settings.batch_size, tf.input_size)
-        pairs = [(j, i) for j, g in enumerate(sampling) for i in range(len(g))]
-        # alignment needs every patch of an image before it merges any: the one mode that holds them
-        held: Optional[list[list[Any]]] = None
-        if settings.align != "none":
-            held = [[None] * len(g) for g in sampling]
-        for s in range(0, len(pairs), step):
-            segments = _segments(pairs[s : s + step])
-            patches = _cat([sample_patches(source[j], sampling[j], i0, i1, fill) for j, i0, i1 in segments])
-            valid = _cat([sampling[j].valid[i0:i1] for j, i0, i1 in segments])
-            n_valid = sum(sampling[j].valid_count[i0:i1].sum() for j, i0, i1 in segments)
-            K_patch = _cat([sampling[j].K_patches[i0:i1] for j, i0, i1 in segments])
-            seeing = [bool(v) for j, i0, i1 in segments for v in sampling[j].all_valid[i0:i1]]
-            x = tf.images(patches)
-            K_in = tf.intrinsics(K_patch)
-            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                out = model(x, K_in)
-            d, c = _split_output(out, x.shape[0], tf.input_size, any_size=tf.output_resize is not None)
-            d, bad, complete = _checked_depth(tf.output(d, K_in, is_depth=True), valid, seeing, n_valid)
-            n_bad = n_bad + bad
-            if c is not None:
-                c = clean_depth(tf.output(c, K_in, is_depth=False), torch.float32)
-            k = 0
-            for j, i0, i1 in segments:
-                for i in range(i0, i1):
-                    if held is not None:
-                        held[j][i] = (d[k], None if c is None else c[k])
-                    else:
-                        accumulators[j].add(i, d[k], None if c is None else c[k], complete=complete[k])
-                    k += 1
-        for j, (b, acc) in enumerate(zip(members, accumulators)):
-            scales = None
-            if held is not None:
-                scales = _aligned_merge(acc, held[j], None if anchors is None else anchors[b])
-            results[b] = acc.result()
-            results[b].patch_scales = scales
-    if image_range is None:
-        n = int(n_bad)
-    else:
-        n, lo, hi = torch.cat([n_bad.double().view(1), image_range.double().to(device)]).tolist()
-        check_image_range(lo, hi, "image")
-    if n:
-        n = int(n)
-        if settings.invalid_depth == "raise":
-            raise ValueError(f"model returned non-finite or non-positive depth at {n} patch pixels; "
-                             "from Python, build the PatchWrapper with invalid_depth='mask' (patchwrap "
-                             "predict / eval: --invalid-depth mask) to drop such pixels with a warning")
-        if on_masked is not None:
-            on_masked(n)
-        else:
-            _warn(f"masking {n} patch pixels where the model returned non-finite or non-positive depth",
-                  RuntimeWarning)
-    return results  # type: ignore[return-value]
-
-
 def _camera_name(camera: Any) -> str:
     """How errors name the camera argument: "camera" for patchwrap.cameras models, "K" for a pinhole matrix."""
     if isinstance(camera, (Camera, dict)):
@@ -282,48 +69,6 @@ def _camera_name(camera: Any) -> str:
     if isinstance(camera, (list, tuple)) and any(isinstance(c, Camera) for c in camera):
         return "camera"
     return "K"
-
-
-def _checked_depth(d: torch.Tensor, valid: torch.Tensor, seeing: list[bool], n_valid: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor, list[bool]]:
-    """The model's (n, h, w) depth as the merge reads it: 0 outside the patch pixels that see the source and where
-    the value is not finite and > 0; with the count of such values at seeing pixels and, per patch, whether every
-    pixel holds a depth (``complete_patches``; ``seeing``: per patch, whether all its pixels see the source). On the
-    CPU, where reading a value costs nothing, a batch whose values are all finite and positive (the usual case)
-    skips the cleaning passes."""
-    d = d.float()
-    full = all(seeing)
-    if d.device.type == "cpu" and math.isfinite(float(d.sum())) and float(d.amin()) > 0:
-        return (d if full else d * valid), torch.zeros((), dtype=torch.int64), list(seeing)
-    d = clean_depth(d, torch.float32)
-    if not full:
-        d.mul_(valid)
-    positive = torch.sign(d).flatten(1).sum(1)
-    return d, n_valid - positive.sum().to(torch.int64), complete_patches(d, positive)
-
-
-def _aligned_merge(accumulator: DepthAccumulator, held: list[Any], anchor: Optional[torch.Tensor]) -> PatchScales:
-    """Scale the held (depth, confidence) of every patch of one image by the alignment and merge them."""
-    scaled, scales = align_patches(accumulator.geometry, torch.stack([d for d, _ in held]), anchor)
-    complete = complete_patches(scaled)
-    for i, (_, confidence) in enumerate(held):
-        accumulator.add(i, scaled[i], confidence, complete=complete[i])
-    return scales
-
-
-def _cat(tensors: list[torch.Tensor]) -> torch.Tensor:
-    return tensors[0] if len(tensors) == 1 else torch.cat(tensors)
-
-
-def _segments(pairs: Sequence[tuple[int, int]]) -> list[tuple[int, int, int]]:
-    """(image, first patch, end patch) runs of consecutive (image, patch) pairs."""
-    out: list[tuple[int, int, int]] = []
-    for j, i in pairs:
-        if out and out[-1][0] == j and out[-1][2] == i:
-            out[-1] = (j, out[-1][1], i + 1)
-        else:
-            out.append((j, i, i + 1))
-    return out
 
 
 class PatchWrapper:
@@ -408,7 +153,7 @@ class PatchWrapper:
             if key in self._warned:
                 return
             self._warned.add(key)
-        _warn(message, category)
+        warn_user(message, category)
 
     @property
     def constraints(self) -> InputConstraints:

@@ -15,9 +15,9 @@ from patchwrap.cameras import Fisheye, Mei
 from patchwrap.merging.geometry import merge_geometry
 from patchwrap.merging.merge import merge_patches
 from patchwrap.planning.layout import _plan_layout
+from patchwrap.run import predict_patches
 from patchwrap.sampling.extract import extract_patch_batch
 from patchwrap.sampling.geometry import GEOMETRY_CACHE, sampling_geometry
-from patchwrap.wrapper import predict_patches
 
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
 SIZE = (375, 1242)

@@ -283,7 +283,7 @@ def test_K_of_another_image_size_is_refused_for_every_method():
 
 
 def test_batch_size_auto_keeps_calls_under_the_pixel_budget():
-    from patchwrap.wrapper import DEFAULT_BATCH_PIXELS, batch_patches
+    from patchwrap.run import DEFAULT_BATCH_PIXELS, batch_patches
 
     assert PatchWrapper(constant_model).settings.batch_size == "auto"
     assert batch_patches("auto", (616, 1064)) == DEFAULT_BATCH_PIXELS // (616 * 1064) == 3
