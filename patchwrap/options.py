@@ -9,8 +9,9 @@ image size, the camera and the model's constraints: it is built (and checked) on
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal, Optional, Union, get_args
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 if TYPE_CHECKING:
     from .model.constraints import InputConstraints
@@ -77,8 +78,7 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) or type(v).__module__ == "numpy" and hasattr(v, "dtype") and v.dtype.kind in "iu"
 
 
-@dataclass(frozen=True)
-class PlanOptions:
+class PlanOptions(BaseModel):
     """What a layout is planned from besides the image size, the camera and the model's constraints.
 
     ``method``: see ``Method``; ``patch_size`` (h, w) or None (the planner chooses); ``num_patches`` per row or
@@ -88,25 +88,47 @@ class PlanOptions:
     planned patch (``"auto"``: the constraints' pixel budget, else 0.5 Mpx with a note; None lifts it); ``down``
     the source-frame direction patches of non-pinhole sources stand upright about; ``undistort_fov`` degrees.
 
-    Build it with ``PlanOptions.create(...)``, which checks every value and names the argument at fault.
+    Build it with ``PlanOptions.create(...)``, whose errors name the argument at fault and the expected form.
     """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
     method: Method = "warp"
     patch_size: Optional[tuple[int, int]] = None
-    num_patches: Optional[int] = None
-    focal: Optional[float] = None
-    rows: int = 1
-    padding: Optional[float] = None
+    num_patches: Optional[int] = Field(None, ge=1)
+    focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
+    rows: int = Field(1, ge=1)
+    padding: Optional[float] = Field(None, ge=0.0, lt=1.0)
     rotation: Rotation = "upright"
-    max_patch_pixels: Union[int, Literal["auto"], None] = "auto"
+    max_patch_pixels: Union[Literal["auto"], int, None] = "auto"
     down: tuple[float, float, float] = DEFAULT_DOWN
-    undistort_fov: float = DEFAULT_UNDISTORT_FOV
+    undistort_fov: float = Field(DEFAULT_UNDISTORT_FOV, ge=1.0, lt=179.0)
+
+    @field_validator("down")
+    @classmethod
+    def _down(cls, v):
+        if not all(math.isfinite(x) for x in v) or not any(v):
+            raise ValueError(f"down must be a finite non-zero 3-vector (gravity in the source frame), got {v!r}")
+        return v
+
+    @field_validator("max_patch_pixels")
+    @classmethod
+    def _max_pixels(cls, v):
+        return check_max_patch_pixels(v)
+
+    @field_validator("patch_size")
+    @classmethod
+    def _positive(cls, v):
+        if v is not None and (v[0] < 1 or v[1] < 1):
+            raise ValueError(f"patch_size must be (h, w) with positive sides, got {v}")
+        return v
 
     @classmethod
     def create(cls, *, method: Any = "warp", patch_size: Any = None, num_patches: Any = None, focal: Any = None,
                rows: Any = 1, padding: Any = None, rotation: Any = "upright", max_patch_pixels: Any = "auto",
-               down: Any = DEFAULT_DOWN, undistort_fov: Any = DEFAULT_UNDISTORT_FOV) -> PlanOptions:
-        """Checked and normalised options: a ValueError or TypeError names the argument and the expected form."""
+               down: Any = DEFAULT_DOWN, undistort_fov: Any = DEFAULT_UNDISTORT_FOV, **more: Any) -> PlanOptions:
+        """Checked and normalised options (``more``: the fields of a subclass): a ValueError or TypeError names the
+        argument and the expected form."""
         check_choice(method, METHODS, "method")
         check_choice(rotation, ROTATIONS, "rotation")
         if patch_size is not None:
@@ -128,12 +150,9 @@ class PlanOptions:
         if method == "full" and any(v is not None for v in (patch_size, num_patches, focal)):
             raise ValueError("method='full' runs the model on the whole image: patch_size, num_patches and focal "
                              "must be None")
-        down = _check_down(down)
-        if isinstance(undistort_fov, bool) or not isinstance(undistort_fov, (int, float)) or not (
-                1.0 <= undistort_fov < 179.0):
-            raise ValueError(f"undistort_fov must be degrees in [1, 179), got {undistort_fov!r}")
-        return cls(method, patch_size, None if num_patches is None else int(num_patches), focal, int(rows), padding,
-                   rotation, check_max_patch_pixels(max_patch_pixels), down, float(undistort_fov))
+        return cls(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows,
+                   padding=padding, rotation=rotation, max_patch_pixels=max_patch_pixels, down=tuple(down),
+                   undistort_fov=undistort_fov, **more)
 
     def check_constraints(self, constraints: InputConstraints) -> None:
         """Refuse a fixed ``patch_size`` that the model's constraints do not admit."""
@@ -142,12 +161,8 @@ class PlanOptions:
             if problems:
                 raise ValueError(f"patch_size {self.patch_size} breaks the model's constraints: {'; '.join(problems)}")
 
-
-def _check_down(down: Any) -> tuple[float, float, float]:
-    try:
-        v = tuple(float(x) for x in down)
-    except (TypeError, ValueError):
-        raise TypeError(f"down must be a 3-vector (gravity in the source frame), got {down!r}") from None
-    if len(v) != 3 or not all(math.isfinite(x) for x in v) or not any(v):
-        raise ValueError(f"down must be a finite non-zero 3-vector (gravity in the source frame), got {down!r}")
-    return v  # type: ignore[return-value]
+    def plan_options(self) -> PlanOptions:
+        """Only the planning fields (a subclass's settings without the rest)."""
+        if type(self) is PlanOptions:
+            return self
+        return PlanOptions(**{k: getattr(self, k) for k in PlanOptions.model_fields})

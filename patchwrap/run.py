@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import Any, Literal, Optional, Union
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import ConfigDict, field_validator
 
 from .merging.align import Align, PatchScales, align_patches
 from .merging.depth_kinds import DepthKind, default_depth_kind
@@ -26,12 +26,11 @@ from .merging.merge import DepthAccumulator, MergedDepth, clean_depth, complete_
 from .model.adapter import PatchModel
 from .model.constraints import InputConstraints
 from .model.model_input import InputTransform, plan_model_input
-from .planning.fov import DEFAULT_UNDISTORT_FOV
-from .planning.geometry import DEFAULT_DOWN, Rotation
-from .planning.layout import Method, PatchLayout, input_scale
+from .options import InvalidDepth, PlanOptions
+from .planning.layout import PatchLayout, input_scale
 from .sampling.extract import fill_values, sample_patches, source_for_sampling
 from .sampling.geometry import SamplingGeometry, sampling_geometry
-from .validation import check_image_range, check_max_patch_pixels
+from .validation import check_image_range
 
 __all__ = ["predict_patches", "WrapperSettings", "batch_patches", "warn_user", "DEFAULT_BATCH_PIXELS"]
 
@@ -58,52 +57,24 @@ def batch_patches(batch_size: Union[int, str], input_size: tuple[int, int]) -> i
     return int(batch_size)
 
 
-class WrapperSettings(BaseModel):
-    """Settings of a PatchWrapper, validated once when it is built."""
+class WrapperSettings(PlanOptions):
+    """Settings of a PatchWrapper, validated once when it is built: the plan's options (``PlanOptions``) and how the
+    run goes (``batch_size``, ``weight``, ``dtype``, ``invalid_depth``, ``align``, ``depth_kind``)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
 
-    method: Method = "warp"
-    patch_size: Optional[tuple[int, int]] = None
-    num_patches: Optional[int] = Field(None, ge=1)
-    focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
-    rows: int = Field(1, ge=1)
-    padding: Optional[float] = Field(None, ge=0.0, lt=1.0)
-    rotation: Rotation = "upright"
     batch_size: Union[Literal["auto"], int] = "auto"
-    max_patch_pixels: Union[Literal["auto"], int, None] = "auto"
     weight: Union[Literal["gaussian", "uniform"], Callable] = "gaussian"
     dtype: Optional[Literal["float32", "float16", "bfloat16"]] = None
-    invalid_depth: Literal["raise", "mask"] = "raise"
+    invalid_depth: InvalidDepth = "raise"
     align: Align = "none"
     depth_kind: Optional[DepthKind] = None
-    down: tuple[float, float, float] = DEFAULT_DOWN
-    undistort_fov: float = Field(DEFAULT_UNDISTORT_FOV, ge=1.0, lt=179.0)
-
-    @field_validator("down")
-    @classmethod
-    def _down(cls, v):
-        if not all(math.isfinite(x) for x in v) or not any(v):
-            raise ValueError(f"down must be a finite non-zero 3-vector (gravity in the source frame), got {v!r}")
-        return v
 
     @field_validator("batch_size")
     @classmethod
     def _batch(cls, v):
         if v != "auto" and (isinstance(v, bool) or v < 1):
             raise ValueError(f"batch_size must be 'auto' or a positive integer, got {v!r}")
-        return v
-
-    @field_validator("max_patch_pixels")
-    @classmethod
-    def _max_pixels(cls, v):
-        return check_max_patch_pixels(v)
-
-    @field_validator("patch_size")
-    @classmethod
-    def _positive(cls, v):
-        if v is not None and (v[0] < 1 or v[1] < 1):
-            raise ValueError(f"patch_size must be (h, w) with positive sides, got {v}")
         return v
 
 

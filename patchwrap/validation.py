@@ -10,7 +10,7 @@ import torch
 
 from .cameras.intrinsics import Intrinsics
 from .model.constraints import InputConstraints
-from .options import DEFAULT_FOV_PADDING, METHODS, ROTATIONS, check_choice, check_max_patch_pixels, check_size
+from .options import PlanOptions, check_max_patch_pixels, check_size
 
 __all__ = [
     "check_intrinsics",
@@ -22,8 +22,6 @@ __all__ = [
     "check_image_range",
     "check_intrinsics_fit",
     "check_max_patch_pixels",
-    "METHODS",
-    "ROTATIONS",
 ]
 
 
@@ -102,34 +100,14 @@ def check_layout_options(
     *, method: Any, patch_size: Any, num_patches: Any, focal: Any, rows: Any, padding: Any, rotation: Any,
     constraints: InputConstraints,
 ) -> Optional[tuple[int, int]]:
-    """Validate the layout settings shared by plan_layout and PatchWrapper; returns patch_size as (h, w)."""
-    check_choice(method, METHODS, "method")
-    check_choice(rotation, ROTATIONS, "rotation")
+    """Validate the layout settings shared by plan_layout and PatchWrapper (``PlanOptions.create``) against the
+    model's constraints; returns patch_size as (h, w)."""
+    options = PlanOptions.create(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
+                                 rows=rows, padding=padding, rotation=rotation)
     if not isinstance(constraints, InputConstraints):
         raise TypeError(f"constraints must be an InputConstraints, got {type(constraints).__name__}")
-    if patch_size is not None:
-        patch_size = check_size(patch_size, "patch_size")
-        problems = constraints.size_violations(patch_size)
-        if problems:
-            raise ValueError(f"patch_size {patch_size} breaks the model's constraints: {'; '.join(problems)}")
-    if num_patches is not None and (isinstance(num_patches, bool) or not isinstance(num_patches, (int, np.integer))
-                                    or num_patches < 1):
-        raise ValueError(f"num_patches must be a positive integer or None, got {num_patches!r}")
-    if focal is not None:
-        if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
-            raise ValueError(f"focal must be a finite number > 0 or None, got {focal!r}")
-        if method == "crop":
-            raise ValueError("focal is refused with method='crop': a crop keeps the image focal (f' = f); "
-                             "resize the image explicitly to change scale")
-    if isinstance(rows, bool) or not isinstance(rows, (int, np.integer)) or rows < 1:
-        raise ValueError(f"rows must be a positive integer, got {rows!r}")
-    if padding is not None and (isinstance(padding, bool) or not isinstance(padding, (int, float))
-                                or not (0.0 <= padding < 1.0)):
-        raise ValueError(f"padding must be a fraction in [0, 1) or None (0 for pinhole sources, "
-                         f"{DEFAULT_FOV_PADDING} for other cameras), got {padding!r}")
-    if method == "full" and any(v is not None for v in (patch_size, num_patches, focal)):
-        raise ValueError("method='full' runs the model on the whole image: patch_size, num_patches and focal must be None")
-    return patch_size
+    options.check_constraints(constraints)
+    return options.patch_size
 
 
 def check_image_range(lo: float, hi: float, name: str = "image") -> None:

@@ -29,7 +29,7 @@ from .planning.fov import DEFAULT_UNDISTORT_FOV
 from .planning.geometry import DEFAULT_DOWN, Rotation
 from .planning.layout import Method, PatchLayout, _plan_layout
 from .run import WrapperSettings, predict_patches, warn_user
-from .validation import check_cameras_batch, check_image, check_layout_options
+from .validation import check_cameras_batch, check_image
 
 __all__ = ["PatchWrapper", "DepthPrediction"]
 
@@ -130,14 +130,13 @@ class PatchWrapper:
             model = CallableAdapter(model, constraints or (own if isinstance(own, InputConstraints) else None))
         self.model = model
         self._constraints = constraints
-        patch_size = check_layout_options(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
-                                          rows=rows, padding=padding, rotation=rotation, constraints=self.constraints)
-        self.settings = WrapperSettings(
+        self.settings = WrapperSettings.create(
             method=method, patch_size=patch_size, num_patches=num_patches, focal=focal, rows=rows, padding=padding,
             rotation=rotation, batch_size=batch_size, max_patch_pixels=max_patch_pixels, weight=weight, dtype=dtype,
             invalid_depth=invalid_depth, align=align, depth_kind=depth_kind, down=tuple(down),
             undistort_fov=undistort_fov,
         )
+        self.settings.check_constraints(self.constraints)
         self.device = torch.device(device) if device is not None else model_device(model)
         self._call = as_patch_model(model)
         self._layouts: ToleranceCache[PatchLayout] = ToleranceCache(self._CACHE_SIZE)
