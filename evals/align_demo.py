@@ -38,7 +38,7 @@ def _oracle_pair(align: str, seed: int = 0) -> tuple[np.ndarray, Any, Any, Optio
 
     from patchwrap import InputConstraints, extract_patches
     from patchwrap.merging.merge import merge_patches
-    from patchwrap.planning.layout import _plan_layout
+    from patchwrap.planning.plan import _plan_layout
     from patchwrap.synthetic import DistanceOracle, render_scene
 
     size = (375, 1242)

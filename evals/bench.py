@@ -21,7 +21,7 @@ What it measures (each section selectable with ``--sections``; 1 torch thread un
   the crop's grid), the first (cold, planning included) call, and the peak RSS increase of one call, measured
   in a fresh child process per (size, variant) (``--child``).
 - ``planning``: ms per uncached plan (a new K / camera per repeat, focal perturbed by 1e-6 relative, planner
-  memo ``patchwrap.planning.layout._INTERVALS`` cleared): default pinhole (KITTI K), UniDepth- and Metric3D-like
+  memo ``patchwrap.planning.intervals._INTERVALS`` cleared): default pinhole (KITTI K), UniDepth- and Metric3D-like
   constraints (their adapters' defaults), two rows, fisheyes (Kannala-Brandt 190 deg, KITTI-360 MEI) and a
   full equirectangular panorama.
 - ``cuda`` (only with a GPU): predict over the model alone for a ViT-S-sized model (timm
@@ -289,10 +289,10 @@ def grid_case(size: tuple[int, int], quick: bool) -> Case:
 
 def clear_planner_memo() -> None:
     """Forget what a first call would not know: the planner's interval memo and the per-layout geometry."""
-    from patchwrap.planning import layout
+    from patchwrap.planning import intervals
     from patchwrap.sampling import geometry as layout_geometry
 
-    memo = getattr(layout, "_INTERVALS", None)
+    memo = getattr(intervals, "_INTERVALS", None)
     if memo is not None and hasattr(memo, "clear"):
         memo.clear()
     layout_geometry.GEOMETRY_CACHE.clear()
@@ -853,7 +853,7 @@ def planning_cases(quick: bool) -> list[dict[str, Any]]:
 
 
 def section_planning(args: argparse.Namespace) -> dict[str, Any]:
-    from patchwrap.planning.layout import _plan_layout
+    from patchwrap.planning.plan import _plan_layout
 
     cases = planning_cases(args.quick)
     samples: dict[str, list[float]] = {c["name"]: [] for c in cases}
@@ -878,7 +878,7 @@ def section_planning(args: argparse.Namespace) -> dict[str, Any]:
         out.append({"name": c["name"], "layout": described[c["name"]], "goal_ms": goal, **s})
     print("\n## Planning (uncached, CPU)\n")
     print(f"ms per plan (median of {args.repeats}, interleaved): a new K / camera per repeat (focal x (1 + 1e-6 i); "
-          "the panorama rotated by 1e-6 i rad), patchwrap.planning.layout._INTERVALS cleared before each plan.\n")
+          "the panorama rotated by 1e-6 i rad), patchwrap.planning.intervals._INTERVALS cleared before each plan.\n")
     print(md_table(["layout", "patches", "median ms", "IQR ms", "goal ms"], rows))
     return {"cases": out}
 

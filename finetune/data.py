@@ -34,7 +34,8 @@ from patchwrap.cameras import Camera, as_camera, camera_cache_key
 from patchwrap.cameras.intrinsics import Intrinsics
 from patchwrap.planning.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
 from patchwrap.planning.geometry import DEFAULT_DOWN, Rotation
-from patchwrap.planning.layout import PatchCamera, PatchLayout, admissible, make_patch
+from patchwrap.planning.intervals import admissible
+from patchwrap.planning.patch import PatchCamera, PatchLayout, make_patch
 from patchwrap.sampling.extract import extract_depth, extract_patch_batch
 
 __all__ = ["PatchDataset", "PatchDraw", "TrainMethod"]

@@ -55,7 +55,7 @@ from patchwrap.data.io import atomic_write, write_json
 from patchwrap.model.adapter import DepthAdapter
 from patchwrap.model.model_input import plan_model_input
 from patchwrap.model.registry import get_adapter, import_object
-from patchwrap.planning.layout import plan_layout
+from patchwrap.planning.plan import plan_layout
 
 from .config import ConfigError, DatasetConfig, OptimizerConfig, TrainConfig, load_config
 from .data import PatchDataset

@@ -34,11 +34,11 @@ _EXPORTS = {
     "camera_from_dict": "cameras.models",
     "read_camera_file": "cameras.files",
     "InputConstraints": "model.constraints",
-    "PatchCamera": "planning.layout",
-    "PatchLayout": "planning.layout",
-    "plan_layout": "planning.layout",
-    "make_patch": "planning.layout",
-    "coverage_mask": "planning.layout",
+    "PatchCamera": "planning.patch",
+    "PatchLayout": "planning.patch",
+    "plan_layout": "planning.plan",
+    "make_patch": "planning.patch",
+    "coverage_mask": "planning.patch",
     "extract_patches": "sampling.extract",
     "extract_depth": "sampling.extract",
     "patch_valid_mask": "sampling.extract",
@@ -109,6 +109,7 @@ if TYPE_CHECKING:
     from .merging.merge import MergedDepth, merge_patches
     from .model.adapter import CallableAdapter, DepthAdapter, TrainOutput
     from .model.constraints import InputConstraints
-    from .planning.layout import PatchCamera, PatchLayout, coverage_mask, make_patch, plan_layout
+    from .planning.patch import PatchCamera, PatchLayout, coverage_mask, make_patch
+    from .planning.plan import plan_layout
     from .sampling.extract import DepthPatches, extract_depth, extract_patches, patch_valid_mask
     from .wrapper import DepthPrediction, PatchWrapper, predict_patches

@@ -32,7 +32,8 @@ from .model.constraints import InputConstraints
 from .model.model_input import plan_model_input
 from .planning.fov import DEFAULT_UNDISTORT_FOV
 from .planning.geometry import DEFAULT_DOWN, Rotation
-from .planning.layout import Method, PatchLayout, _plan_layout, input_scale
+from .planning.patch import Method, PatchLayout
+from .planning.plan import _plan_layout, input_scale
 from .sampling.extract import fill_values, sample_patches, source_for_sampling
 from .sampling.geometry import sampling_geometry
 from .validation import check_cameras_batch, check_image, check_image_range, check_layout_options, check_max_patch_pixels

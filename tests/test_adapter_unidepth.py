@@ -29,7 +29,7 @@ from patchwrap import PatchWrapper
 from patchwrap.adapters.unidepth import IMAGENET_MEAN, IMAGENET_STD, UniDepthAdapter
 from patchwrap.model.model_input import plan_model_input
 from patchwrap.model.registry import get_adapter
-from patchwrap.planning.layout import plan_layout
+from patchwrap.planning.plan import plan_layout
 from patchwrap.synthetic import render_scene
 
 K_KITTI = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])

@@ -10,7 +10,7 @@ import torch
 from patchwrap import InputConstraints, PatchWrapper, extract_patches
 from patchwrap.merging.align import solve_patch_scales
 from patchwrap.merging.merge import merge_patches
-from patchwrap.planning.layout import _plan_layout
+from patchwrap.planning.plan import _plan_layout
 from patchwrap.synthetic import DistanceOracle, render_scene
 
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])

@@ -11,13 +11,15 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from reference.geometry import rotation_toward_ray
 
 from patchwrap import PatchWrapper
 from patchwrap.cameras import Equirectangular, Fisheye, OpenCV, Pinhole, camera_from_dict
 from patchwrap.merging.merge import merge_patches
 from patchwrap.planning.fov import plan_fov_layout
-from patchwrap.planning.geometry import homography_image_to_patch, patch_intrinsics, rotation_toward_ray
-from patchwrap.planning.layout import PatchCamera, PatchLayout, plan_layout
+from patchwrap.planning.geometry import homography_image_to_patch, patch_intrinsics
+from patchwrap.planning.patch import PatchCamera, PatchLayout
+from patchwrap.planning.plan import plan_layout
 from patchwrap.sampling.extract import extract_depth, extract_patches
 from patchwrap.synthetic import DISTANCE_SCALE, DistanceOracle, render_scene, scene_distance
 

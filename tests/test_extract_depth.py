@@ -22,7 +22,8 @@ import pytest
 import torch
 from conftest import require_data
 
-from patchwrap.planning.layout import PatchLayout, make_patch, plan_layout
+from patchwrap.planning.patch import PatchLayout, make_patch
+from patchwrap.planning.plan import plan_layout
 from patchwrap.sampling.extract import SPARSE_DENSITY, extract_depth
 
 SPARSE_SETS = ("kitti_raw", "kitti_object", "nuscenes")

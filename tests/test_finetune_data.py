@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 from conftest import require_data
+from reference.geometry import fraction_outside
 
 from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, make_patch, plan_layout
 from patchwrap.cameras import Camera, Equirectangular, Fisheye, OpenCV, Pinhole, camera_from_dict
 from patchwrap.evals.datasets import ManifestDataset
 from patchwrap.finetune.data import PatchDataset
 from patchwrap.planning.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
-from patchwrap.planning.geometry import fraction_outside
 from patchwrap.synthetic import DistanceOracle, render_scene, scene_distance
 
 

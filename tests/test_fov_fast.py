@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from reference.fov import dense_incidence, fov_coverage_reference, greedy_reference, project_to_patch, samples_reference
 
 from patchwrap.cameras import OpenCV
 from patchwrap.evals import world
@@ -92,7 +93,7 @@ def test_planning_mask_of_a_narrow_image_circle():
 def test_samples_against_the_reference(name, count):
     camera = CAMERAS[name]
     mask = camera.valid_mask()
-    ref = F._samples_reference(camera, mask, count)
+    ref = samples_reference(camera, mask, count)
     for solid in (None, "grid", "exact"):
         s = F._samples(camera, mask, count, solid=solid)
         assert np.array_equal(s.rays, ref.rays) and np.array_equal(s.grid, ref.grid) and s.step == ref.step
@@ -118,11 +119,11 @@ def test_inside_against_the_dense_product(name, index):
     camera = CAMERAS[name]
     mask, samples, tiles, Rs, K, size = setup(camera, index)
     inside = F._inside(Rs, K, size, samples, tiles)
-    dense = F._project_to_patch(Rs, K, size, samples.rays)
-    assert np.array_equal(inside.dense(), dense)
+    dense = project_to_patch(Rs, K, size, samples.rays)
+    assert np.array_equal(dense_incidence(inside), dense)
     assert np.array_equal(inside.counts(), dense.sum(axis=1))
     for side in (1, 3, 8):  # any tiling
-        assert np.array_equal(F._inside(Rs, K, size, samples, F._tiles(samples, side)).dense(), dense)
+        assert np.array_equal(dense_incidence(F._inside(Rs, K, size, samples, F._tiles(samples, side))), dense)
 
 
 @pytest.mark.parametrize("name", list(CAMERAS))
@@ -132,8 +133,8 @@ def test_greedy_against_the_reference(name, target, count):
     mask, samples, tiles, Rs, K, size = setup(camera)
     ok = F._admissible(camera, mask, Rs, K, size, 0.25)
     inside = F._inside(Rs[ok], K, size, samples, tiles)
-    dense = inside.dense()
-    assert F._greedy(inside, target, count) == F._greedy_reference(dense, np.ones(dense.shape[1]), target, count)
+    dense = dense_incidence(inside)
+    assert F._greedy(inside, target, count) == greedy_reference(dense, np.ones(dense.shape[1]), target, count)
 
 
 @pytest.mark.parametrize("name", list(CAMERAS))
@@ -142,7 +143,7 @@ def test_coverage_against_the_reference(name):
     layout = F.plan_fov_layout(fresh(camera))
     mask = camera.valid_mask()
     cov, solid = F.fov_coverage(camera, layout.patches, mask)
-    ref_cov, ref_solid = F._fov_coverage_reference(camera, layout.patches, mask)
+    ref_cov, ref_solid = fov_coverage_reference(camera, layout.patches, mask)
     assert cov == ref_cov
     assert abs(solid - ref_solid) < 1e-4  # 0.01 percentage point: the grid's solid angles
     assert (cov, solid) == (layout.coverage, layout.solid_angle_coverage)
@@ -154,7 +155,7 @@ def plan_reference(camera, constraints: InputConstraints, padding: float = F.DEF
     c = constraints
     f = float(c.render_focal if c.render_focal is not None else camera.focal_per_radian)
     mask = camera.valid_mask()
-    samples = F._samples_reference(camera, mask)
+    samples = samples_reference(camera, mask)
     d = F.candidate_directions(camera, mask)
     Rs = rotations_toward_rays(d, F.DEFAULT_DOWN, np.arctan2(d[:, 0], d[:, 2]))
     best = None
@@ -163,8 +164,8 @@ def plan_reference(camera, constraints: InputConstraints, padding: float = F.DEF
         ok = admissible_reference(camera, mask, Rs, K, size, padding)
         if not ok.any():
             continue
-        inside = F._project_to_patch(Rs[ok], K, size, samples.rays)
-        picks, share = F._greedy_reference(inside, np.ones(len(samples.rays)), F.DEFAULT_FOV_TARGET, num_patches)
+        inside = project_to_patch(Rs[ok], K, size, samples.rays)
+        picks, share = greedy_reference(inside, np.ones(len(samples.rays)), F.DEFAULT_FOV_TARGET, num_patches)
         reached = min(share, F.DEFAULT_FOV_TARGET) >= F.DEFAULT_FOV_TARGET - 1e-9
         key = (not reached, 0.0 if reached else -share, -size[0], len(picks))
         if best is None or key < best[0]:
@@ -192,7 +193,7 @@ def test_plan_against_the_reference_planner(name, kw):
     layout = F.plan_fov_layout(fresh(camera), **kw)
     assert all(p.size == size for p in layout.patches)
     assert np.array_equal(np.stack([p.R for p in layout.patches]), Rs)
-    cov, _ = F._fov_coverage_reference(camera, layout.patches, camera.valid_mask())
+    cov, _ = fov_coverage_reference(camera, layout.patches, camera.valid_mask())
     assert layout.coverage == cov
 
 
@@ -211,4 +212,4 @@ def test_inside_block_of_one_ray_is_the_products_row():
     for i in range(5):
         assert np.array_equal(F._inside_block(rays32[i : i + 1], Rs, K, size)[0], many[i])
     patches = [PatchCamera((0.0, 0.0), size, K, R, None) for R in Rs[:3]]
-    assert F.fov_coverage(camera, patches)[0] == F._fov_coverage_reference(camera, patches, camera.valid_mask())[0]
+    assert F.fov_coverage(camera, patches)[0] == fov_coverage_reference(camera, patches, camera.valid_mask())[0]

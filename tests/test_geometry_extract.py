@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, make_patch, patch_valid_mask, plan_layout
 from patchwrap.planning.geometry import homography_image_to_patch, rotation_toward
-from patchwrap.planning.layout import PatchCamera
+from patchwrap.planning.patch import PatchCamera
 from patchwrap.sampling.extract import extract_patch_batch
 
 PATCH = (300, 450)

@@ -6,9 +6,10 @@ import numpy as np
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from reference.geometry import depth_ratio
 
 from patchwrap import make_patch
-from patchwrap.planning.geometry import depth_ratio, rotation_toward
+from patchwrap.planning.geometry import rotation_toward
 
 focal = st.floats(100.0, 2000.0)
 side = st.integers(8, 800)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from patchwrap import InputConstraints, coverage_mask, plan_layout
-from patchwrap.planning.layout import enclosed_holes
+from patchwrap.planning.coverage import enclosed_holes
 from patchwrap.synthetic import demo_camera
 
 KITTI_SIZE = (375, 1242)
@@ -68,7 +68,7 @@ def test_centres_uniform_between_extreme_admissible_centres():
     y = layout.patches[0].center[1]
     left = make_patch(KITTI_K, (xs[0] - 1.0, y), (300, 450))
     right = make_patch(KITTI_K, (xs[-1] + 1.0, y), (300, 450))
-    from patchwrap.planning.layout import PatchLayout
+    from patchwrap.planning.patch import PatchLayout
     assert not footprints_inside(PatchLayout(KITTI_SIZE, KITTI_K, (left,), "warp"))
     assert not footprints_inside(PatchLayout(KITTI_SIZE, KITTI_K, (right,), "warp"))
 
@@ -145,7 +145,7 @@ def test_crop_layout_keeps_image_focal_and_integer_offsets():
 
 
 def test_padding_lets_patches_leave_the_image_by_at_most_that_fraction():
-    from patchwrap.planning.geometry import fraction_outside
+    from reference.geometry import fraction_outside
     layout = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(352, 544), padding=0.15)
     tight = plan_layout(KITTI_SIZE, KITTI_K, patch_size=(352, 544))
     assert layout.coverage > tight.coverage
@@ -225,8 +225,10 @@ def test_fixed_input_size_with_render_focal_plans_patches_of_that_size():
 
 
 def test_admissible_agrees_with_the_footprint_and_the_outside_fraction_of_each_rolled_patch():
-    from patchwrap.planning.geometry import fraction_outside
-    from patchwrap.planning.layout import admissible, make_patch
+    from reference.geometry import fraction_outside
+
+    from patchwrap.planning.intervals import admissible
+    from patchwrap.planning.patch import make_patch
 
     rng = np.random.default_rng(0)
     centers = np.stack([rng.uniform(0, 1242, 300), rng.uniform(0, 375, 300)], 1)
@@ -249,7 +251,7 @@ def test_admissible_agrees_with_the_footprint_and_the_outside_fraction_of_each_r
 
 
 def test_roll_turns_the_patch_about_its_optical_axis():
-    from patchwrap.planning.layout import make_patch
+    from patchwrap.planning.patch import make_patch
 
     a = make_patch(KITTI_K, (900.0, 200.0), (200, 300))
     b = make_patch(KITTI_K, (900.0, 200.0), (200, 300), roll=0.3)

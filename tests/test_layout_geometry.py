@@ -14,7 +14,7 @@ from patchwrap.cache import ToleranceCache
 from patchwrap.cameras import Fisheye, Mei
 from patchwrap.merging.geometry import merge_geometry
 from patchwrap.merging.merge import merge_patches
-from patchwrap.planning.layout import _plan_layout
+from patchwrap.planning.plan import _plan_layout
 from patchwrap.sampling.extract import extract_patch_batch
 from patchwrap.sampling.geometry import GEOMETRY_CACHE, sampling_geometry
 from patchwrap.wrapper import predict_patches

@@ -17,7 +17,8 @@ import pytest
 import torch
 
 from patchwrap.merging.merge import MergedDepth, footprint_box, merge_patches
-from patchwrap.planning.layout import PatchLayout, coverage_mask, make_patch, plan_layout
+from patchwrap.planning.patch import PatchLayout, coverage_mask, make_patch
+from patchwrap.planning.plan import plan_layout
 
 # KITTI P_rect_02 of 2011_09_26 (the K of ../shared/data/kitti_raw), 375 x 1242
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])

@@ -223,7 +223,7 @@ def scaled(depth, dominant, factors):
 def kitti_dominant(method="warp"):
     from patchwrap.merging.geometry import dominant_patch
     from patchwrap.model.constraints import InputConstraints
-    from patchwrap.planning.layout import _plan_layout
+    from patchwrap.planning.plan import _plan_layout
 
     layout = _plan_layout((375, 1242), KITTI_K, constraints=InputConstraints(), method=method)
     return dominant_patch(layout).numpy(), len(layout.patches)

@@ -4,11 +4,27 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference.pinhole import (
+    column_spans,
+    coverage_fast,
+    coverage_reference,
+    grid_points,
+    row_centers,
+    seen_reference,
+    solve_interval,
+    spans_reference,
+    union_counts,
+    union_mask,
+)
 
 from patchwrap import coverage_mask, plan_layout
-from patchwrap.planning import layout as L
-from patchwrap.planning.footprints import column_spans, footprint_points, pair_union_mask, union_counts, union_mask, union_sizes
+from patchwrap.planning import coverage as C
+from patchwrap.planning import footprints as FP
+from patchwrap.planning import intervals as I
+from patchwrap.planning import pinhole as P
+from patchwrap.planning.footprints import footprint_points, pair_union_mask, union_sizes
 from patchwrap.planning.geometry import patch_corners
+from patchwrap.planning.patch import inside_patch
 
 KITTI_SIZE = (375, 1242)
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
@@ -23,10 +39,10 @@ def random_camera(rng: np.random.Generator) -> tuple[tuple[int, int], np.ndarray
 
 
 def random_shape(rng: np.random.Generator, size: tuple[int, int], K: np.ndarray, method: str = "warp",
-                 rotation: str = "upright") -> L._Shape:
+                 rotation: str = "upright") -> FP.PatchShape:
     h = int(rng.uniform(0.3, 0.95) * size[0])
     w = int(h * rng.uniform(1.0, 2.0))
-    return L._Shape(method, (h, w), float(K[1, 1]) * float(rng.uniform(0.7, 1.2)), rotation)
+    return FP.PatchShape(method, (h, w), float(K[1, 1]) * float(rng.uniform(0.7, 1.2)), rotation)
 
 
 @pytest.mark.parametrize("rotation", ["upright", "paper"])
@@ -36,7 +52,7 @@ def test_closed_form_footprints_equal_the_homography(rotation):
         size, K = random_camera(rng)
         shape = random_shape(rng, size, K, rotation=rotation)
         centers = rng.uniform([0, 0], [size[1], size[0]], (40, 2))
-        xy, z = L._map(L._patch_to_image(K, centers, shape),
+        xy, z = FP.map_points(FP.patch_to_image(K, centers, shape),
                        np.concatenate([patch_corners(shape.size), np.ones((4, 1))], 1))
         x, y, zz = footprint_points(K, centers, patch_corners(shape.size)[None], np.full(40, shape.focal),
                                     np.tile(np.asarray(shape.size, float), (40, 1)), "warp", rotation)
@@ -56,8 +72,8 @@ def test_batched_intervals_equal_the_sampling_reference(method, rotation, paddin
         shapes = [random_shape(rng, size, K, method, rotation) for _ in range(5)]
         queries = [(sh, along, float(rng.uniform(0, size[0] if along == "x" else size[1])))
                    for sh in shapes for along in ("x", "y")]
-        fast = L._solve_intervals(K, size, padding, queries)
-        slow = [L._solve_interval(K, size, sh, padding, along=along, at=at) for sh, along, at in queries]
+        fast = I._solve_intervals(K, size, padding, queries)
+        slow = [solve_interval(K, size, sh, padding, along=along, at=at) for sh, along, at in queries]
         assert fast == slow
 
 
@@ -67,9 +83,9 @@ def test_admissible_ranges_match_a_dense_brute_force_check():
         size, K = random_camera(rng)
         shape = random_shape(rng, size, K)
         y = (size[0] - 1) / 2
-        iv = L._solve_intervals(K, size, 0.0, [(shape, "x", y)])[0]
+        iv = I._solve_intervals(K, size, 0.0, [(shape, "x", y)])[0]
         xs = np.linspace(-0.5, size[1] - 0.5, 4001)
-        ok = L._admissible(K, size, np.stack([xs, np.full_like(xs, y)], 1), shape, 0.0)
+        ok = I._admissible(K, size, np.stack([xs, np.full_like(xs, y)], 1), shape, 0.0)
         if iv is None:
             assert not ok.any()
             continue
@@ -87,11 +103,11 @@ def test_counted_coverage_equals_the_rasterised_count(method):
         n = int(rng.integers(1, 6))
         centers = np.stack([rng.uniform(0.2, 0.8, n) * size[1], rng.uniform(0.3, 0.7, n) * size[0]], 1)
         for step in (1, 3, 7):
-            grid = L._grid(size, step)
-            assert L._coverage_fast(K, size, step, shape, centers) == L._coverage(K, shape, centers, grid)
+            grid = grid_points(size, step)
+            assert coverage_fast(K, size, step, shape, centers) == coverage_reference(K, shape, centers, grid)
         rows, cols = len(range(0, size[0], 2)), len(range(0, size[1], 2))
-        assert np.array_equal(L._seen_fast(K, size, 2, shape, centers),
-                              L._seen(K, shape, centers, L._grid(size, 2)).reshape(rows, cols))
+        assert np.array_equal(C.seen_map(K, size, 2, shape, centers),
+                              seen_reference(K, shape, centers, grid_points(size, 2)).reshape(rows, cols))
 
 
 def test_column_spans_are_within_a_pixel_of_the_rasterised_columns():
@@ -100,13 +116,13 @@ def test_column_spans_are_within_a_pixel_of_the_rasterised_columns():
         size, K = random_camera(rng)
         shape = random_shape(rng, size, K)
         centers = rng.uniform([0.3 * size[1], 0.4 * size[0]], [0.7 * size[1], 0.6 * size[0]], (3, 2))
-        M = L._patch_to_image(K, centers, shape)
-        xy, _ = L._map(M, np.concatenate([patch_corners(shape.size), np.ones((4, 1))], 1))
+        M = FP.patch_to_image(K, centers, shape)
+        xy, _ = FP.map_points(M, np.concatenate([patch_corners(shape.size), np.ones((4, 1))], 1))
         lo, hi, _, _ = column_spans(xy, np.arange(size[1], dtype=float), 1, size[0])
         H = np.linalg.inv(M)
-        grid = L._grid(size, 1)
+        grid = grid_points(size, 1)
         for k in range(3):
-            seen = L._inside_patch(grid @ H[k].T, shape.size).reshape(size)
+            seen = inside_patch(grid @ H[k].T, shape.size).reshape(size)
             assert np.abs(np.maximum(hi[k] - lo[k] + 1, 0) - seen.sum(axis=0)).max() <= 1
 
 
@@ -118,19 +134,19 @@ def test_batched_rows_of_centres_equal_the_reference():
         for _ in range(4):
             shape = random_shape(rng, size, K)
             y = float(rng.uniform(0.4, 0.6) * size[0])
-            iv = L._solve_interval(K, size, shape, 0.0, along="x", at=y)
+            iv = solve_interval(K, size, shape, 0.0, along="x", at=y)
             if iv is not None:
                 items.append((shape, iv, y))
-        fast = L._row_centers_many(K, items, None)
+        fast = P._row_centers_many(K, items, None)
         for (shape, iv, y), got in zip(items, fast):
-            assert np.array_equal(got, L._row_centers(K, shape, iv, y, None))
+            assert np.array_equal(got, row_centers(K, shape, iv, y, None))
 
 
 @pytest.mark.parametrize("rows", [1, 2])
 def test_plan_coverage_is_the_rasterised_coverage(rows):
     layout = plan_layout(KITTI_SIZE, KITTI_K, rows=rows)
     assert layout.coverage == float(coverage_mask(layout).mean())
-    assert L.layout_coverage(layout, 3) == float(coverage_mask(layout, 3).mean())
+    assert C.layout_coverage(layout, 3) == float(coverage_mask(layout, 3).mean())
 
 
 def test_root_searched_interval_ends_equal_the_refinement_scans():
@@ -143,18 +159,18 @@ def test_root_searched_interval_ends_equal_the_refinement_scans():
         along = np.array([k % 2 == 0 for k in range(len(shapes))])
         at = np.array([float(rng.uniform(0.3, 0.7) * (size[0] if a else size[1])) for a in along])
         extent = np.where(along, size[1], size[0])
-        s = np.array([np.linspace(-0.5, e - 0.5, L._ROW_SAMPLES) for e in extent])
-        ok = L._lines_admissible(K, size, shapes, L._line_centers(along, at, s), 0.0)
+        s = np.array([np.linspace(-0.5, e - 0.5, I._ROW_SAMPLES) for e in extent])
+        ok = I._lines_admissible(K, size, shapes, I._line_centers(along, at, s), 0.0)
         keep = [i for i in range(len(shapes)) if ok[i].any() and not ok[i].all()]
         if not keep:
             continue
         ends = []
         for i in keep:
-            lo_in, lo_out, hi_in, hi_out = L._chosen_run(s[i], ok[i], (extent[i] - 1) / 2)
+            lo_in, lo_out, hi_in, hi_out = I._chosen_run(s[i], ok[i], (extent[i] - 1) / 2)
             ends.append([[lo_in, lo_out], [hi_in, hi_out]])
         sub = [shapes[i] for i in keep]
-        got, failed = L._refined_ends(K, size, sub, along[keep], at[keep], np.array(ends))
-        ref = L._scanned_ends(K, size, sub, along[keep], at[keep], np.array(ends), 0.0)
+        got, failed = I._refined_ends(K, size, sub, along[keep], at[keep], np.array(ends))
+        ref = I._scanned_ends(K, size, sub, along[keep], at[keep], np.array(ends), 0.0)
         assert np.array_equal(got[~failed], ref[~failed])
         checked += int((~failed).sum())
     assert checked > 0
@@ -167,12 +183,12 @@ def test_column_pair_spans_equal_the_rasterised_spans(step):
         size, K = random_camera(rng)
         shape = random_shape(rng, size, K)
         centers = np.stack([rng.uniform(0.2, 0.8, 4) * size[1], rng.uniform(0.3, 0.7, 4) * size[0]], 1)
-        M = L._patch_to_image(K, centers, shape)
-        xy, _ = L._map(M, np.concatenate([patch_corners(shape.size), np.ones((4, 1))], 1))
+        M = FP.patch_to_image(K, centers, shape)
+        xy, _ = FP.map_points(M, np.concatenate([patch_corners(shape.size), np.ones((4, 1))], 1))
         Hs = np.linalg.inv(M)
         sizes = np.tile(np.asarray(shape.size, float), (4, 1))
-        p, c, lo, hi = L._spans(size, step, xy, Hs.__getitem__, sizes)
-        ref_lo, ref_hi = L._spans_reference(size, step, Hs, sizes)
+        p, c, lo, hi = C._spans(size, step, xy, Hs.__getitem__, sizes)
+        ref_lo, ref_hi = spans_reference(size, step, Hs, sizes)
         dense_lo, dense_hi = np.full_like(ref_lo, len(range(0, size[0], step))), np.full_like(ref_hi, -1)
         dense_lo[p, c], dense_hi[p, c] = lo, hi
         assert np.array_equal(dense_hi, ref_hi)
@@ -196,5 +212,5 @@ def test_grouped_linspaces_equal_numpy():
     lo, hi = rng.uniform(-10, 500, 40), rng.uniform(-10, 1500, 40)
     hi[:3] = lo[:3]
     n = rng.integers(2, 20, 40)
-    got = L._linspaces(lo, hi, n)
+    got = P._linspaces(lo, hi, n)
     assert np.array_equal(got, np.concatenate([np.linspace(a, b, k) for a, b, k in zip(lo, hi, n)]))

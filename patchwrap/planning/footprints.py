@@ -1,12 +1,13 @@
-"""Analytic footprints of pinhole patch cameras, for the layout planner (DESIGN.md "Layout").
+"""Footprints of pinhole patch cameras for many patch centres at once, for the pinhole planner.
 
 The footprint of a warp patch in the image is the image of its corners under H^-1 = K_image R^T K_patch^-1,
-a convex quadrilateral in front of the camera; a crop's is an axis-aligned box. Here they are evaluated in
-closed form for many patch centres at once (no rotation matrices, no trigonometry), and the pixels a set of
-patches sees are counted per image column as unions of intervals instead of being rasterised.
+a convex quadrilateral in front of the camera; a crop's is an axis-aligned box. ``patch_to_image`` gives those
+maps as matrices; ``footprint_points`` evaluates them in closed form (no rotation matrices, no trigonometry),
+and the pixels a set of patches sees are counted per image column as unions of intervals (``spans_at``,
+``union_sizes``) instead of being rasterised.
 
 Every decision is returned with an ``unsure`` flag: a value within ``EPS`` of its threshold is not decided
-here, and the caller decides it with the rasterising reference, so the results equal the reference's.
+here, and the caller decides it with the rasterising rule, so the results equal the rasterised ones.
 
 Convention: image pixels with integer centres (an image of width W spans x in [-0.5, W - 0.5]); K_image
 float64 3x3; centres (..., 2) image pixels (x, y); a patch of size (h, w) at focal f' has the principal
@@ -16,18 +17,57 @@ point ((w - 1) / 2, (h - 1) / 2) (``geometry.patch_intrinsics``) and R = R_patch
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal, Optional
 
 import numpy as np
 
-__all__ = ["EPS", "footprint_points", "corner_margins", "admit_points", "line_admissible", "column_spans",
-           "footprint_columns", "spans_at", "union_counts", "union_sizes", "union_mask", "pair_union_mask"]
+from .geometry import Rotation, patch_intrinsics, rotations_toward, rotations_z
+from .patch import Method
 
-#: Distance (pixels) to a threshold below which a float decision is left to the rasterising reference.
+__all__ = ["EPS", "PatchShape", "patch_to_image", "map_points", "footprint_points", "corner_margins", "admit_points",
+           "line_admissible", "footprint_columns", "spans_at", "union_sizes", "pair_union_mask"]
+
+#: Distance (pixels) to a threshold below which a float decision is left to the rasterising rule.
 EPS = 1e-7
 _EPS_Z = 1e-9
 _TOL = 1e-6
 _ADMIT = 12
+
+
+@dataclass(frozen=True)
+class PatchShape:
+    """What the pinhole planner varies: the method, the patch size (h, w), the focal f' and the rotation rule."""
+
+    method: Method
+    size: tuple[int, int]
+    focal: float
+    rotation: Rotation
+
+
+def patch_to_image(K_image: np.ndarray, centers: np.ndarray, shape: PatchShape,
+                   roll: Optional[np.ndarray] = None) -> np.ndarray:
+    """(M, 3, 3) maps patch pixels -> image pixels (H^-1) for M centres (and M rolls, radians)."""
+    h, w = shape.size
+    if shape.method == "crop":
+        x0 = np.floor(centers[:, 0] - (w - 1) / 2 + 0.5)
+        y0 = np.floor(centers[:, 1] - (h - 1) / 2 + 0.5)
+        M = np.tile(np.eye(3), (len(centers), 1, 1))
+        M[:, 0, 2], M[:, 1, 2] = x0, y0
+        return M
+    Kp_inv = np.linalg.inv(patch_intrinsics(shape.size, shape.focal))
+    R = rotations_toward(K_image, centers, shape.rotation)
+    if roll is not None:
+        R = rotations_z(np.asarray(roll, np.float64)) @ R
+    return K_image @ np.transpose(R, (0, 2, 1)) @ Kp_inv
+
+
+def map_points(M: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Homogeneous points (P, 3) mapped by M (M, 3, 3): pixels (M, P, 2) and their homogeneous scale z (M, P)."""
+    q = np.einsum("mij,pj->mpi", M, pts)
+    z = q[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return q[..., :2] / z[..., None], z
 
 
 def footprint_points(K_image: np.ndarray, centers: np.ndarray, points: np.ndarray, focal: np.ndarray,
@@ -114,7 +154,7 @@ def corner_margins(K_image: np.ndarray, image_size: tuple[int, int], centers: np
 
 def admit_points(size: np.ndarray, padding: float) -> np.ndarray:
     """Patch points (L, P, 2) the admissibility rule tests for L sizes (L, 2): the four outer corners with
-    ``padding`` 0, else an ``_ADMIT`` x ``_ADMIT`` grid of cell centres (``layout.admissible``)."""
+    ``padding`` 0, else an ``_ADMIT`` x ``_ADMIT`` grid of cell centres (``intervals.admissible``)."""
     h, w = size[:, 0].astype(np.float64), size[:, 1].astype(np.float64)
     if padding <= 0:
         xs = np.stack([-0.5 + 0 * w, w - 0.5, w - 0.5, -0.5 + 0 * w], 1)
@@ -132,7 +172,7 @@ def line_admissible(K_image: np.ndarray, image_size: tuple[int, int], centers: n
                     size: np.ndarray, method: Literal["warp", "crop"], rotation: str, padding: float
                     ) -> tuple[np.ndarray, np.ndarray]:
     """(ok, unsure), each (L, S) bool: whether centres (L, S, 2) of L patch shapes (``focal`` (L,), ``size``
-    (L, 2)) are admissible under ``layout.admissible``'s rule, and where that is left undecided (a tested
+    (L, 2)) are admissible under ``intervals.admissible``'s rule, and where that is left undecided (a tested
     point within ``EPS`` of the image border or of the camera plane)."""
     H_img, W_img = image_size
     pts = admit_points(size, padding)[:, None]
@@ -158,18 +198,6 @@ def line_admissible(K_image: np.ndarray, image_size: tuple[int, int], centers: n
     return ok_lo, ok_lo != ok_hi
 
 
-def column_spans(corners: np.ndarray, xs: np.ndarray, ys_step: int, rows: int
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per image column, the grid rows inside each of N convex footprints.
-
-    Convention: ``corners`` (N, 4, 2) image pixels, in order around the quadrilateral; grid columns at
-    ``xs`` (C,), grid rows at y = i * ``ys_step`` for i < ``rows``. Returns (lo, hi, cand_lo, cand_hi), each
-    (N, C) int: rows lo..hi are inside for sure, rows cand_lo..cand_hi may be (the others are outside for
-    sure); an empty range has lo > hi. The rows of cand_lo..cand_hi outside lo..hi are left to the caller.
-    """
-    return spans_at(corners[:, None], xs[None, :], ys_step, rows)
-
-
 def footprint_columns(corners: np.ndarray, step: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
     """(p, c), each (P,) int: every pair of a footprint p and a grid column c its x range reaches.
 
@@ -192,8 +220,14 @@ def footprint_columns(corners: np.ndarray, step: int, cols: int) -> tuple[np.nda
 
 def spans_at(corners: np.ndarray, x: np.ndarray, ys_step: int, rows: int, which: Optional[np.ndarray] = None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``column_spans`` of footprints ``corners`` (..., 4, 2) at columns ``x`` (...), broadcast together; with
-    ``which`` (...) int, the footprints are ``corners[which]``."""
+    """Per image column x, the grid rows inside each convex footprint.
+
+    Convention: ``corners`` (..., 4, 2) image pixels, in order around the quadrilateral, and columns ``x`` (...),
+    broadcast together (with ``which`` (...) int, the footprints are ``corners[which]``); grid rows at y = i *
+    ``ys_step`` for i < ``rows``. Returns (lo, hi, cand_lo, cand_hi), each int: rows lo..hi are inside for sure,
+    rows cand_lo..cand_hi may be (the others are outside for sure); an empty range has lo > hi. The rows of
+    cand_lo..cand_hi outside lo..hi are left to the caller.
+    """
     xe = np.asarray(x)[..., None]
     bc = np.roll(corners, -1, axis=-2)
     ax, ay = corners[..., 0], corners[..., 1]
@@ -226,29 +260,6 @@ def spans_at(corners: np.ndarray, x: np.ndarray, ys_step: int, rows: int, which:
         return np.clip(np.nan_to_num(v, nan=-1.0, posinf=rows, neginf=-1.0), lo, hi).astype(np.int64)
 
     return clip(sure_lo, 0, rows), clip(sure_hi, -1, rows - 1), clip(cand_lo, 0, rows), clip(cand_hi, -1, rows - 1)
-
-
-def union_counts(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Sizes of the unions of integer ranges lo..hi (inclusive; empty when lo > hi) over axis 0: (...)."""
-    lo = np.where(hi >= lo, lo, np.iinfo(np.int64).max // 2)
-    order = np.argsort(lo, axis=0, kind="stable")
-    lo = np.take_along_axis(lo, order, 0)
-    hi = np.take_along_axis(hi, order, 0)
-    reach = np.maximum.accumulate(hi, axis=0)
-    prev = np.concatenate([np.full((1,) + hi.shape[1:], -1, np.int64), reach[:-1]], 0)
-    return np.maximum(0, hi - np.maximum(lo, prev + 1) + 1).sum(axis=0)
-
-
-def union_mask(lo: np.ndarray, hi: np.ndarray, rows: int) -> np.ndarray:
-    """(rows, C) bool: grid rows inside any range lo..hi (N, C) of their column."""
-    N, C = lo.shape
-    diff = np.zeros((C, rows + 1), np.int32)
-    keep = hi >= lo
-    cols = np.broadcast_to(np.arange(C), (N, C))[keep]
-    np.add.at(diff, (cols, lo[keep]), 1)
-    np.add.at(diff, (cols, hi[keep] + 1), -1)
-    return (np.cumsum(diff, axis=1)[:, :rows] > 0).T
-
 
 
 def union_sizes(key: np.ndarray, lo: np.ndarray, hi: np.ndarray, keys: int, rows: int) -> np.ndarray:

@@ -1,7 +1,7 @@
-"""Planning over the field of view: warp patch cameras for any source camera (DESIGN.md "Any camera").
+"""Planning over the field of view: warp patch cameras for any source camera.
 
 A patch of a non-pinhole source is a pinhole camera K' = ``patch_intrinsics((h, w), f')`` looking along a
-source ray d, upright about the "down" direction g (``geometry.rotation_toward_ray``). The planner places
+source ray d, upright about the "down" direction g (``geometry.rotations_toward_rays``). The planner places
 patches greedily: candidate directions cover the camera's field of view evenly (a Fibonacci lattice
 within ``max_angle``); a candidate is admissible when at most ``padding`` of its pixels land outside the
 source's valid pixels; each step takes the admissible patch that sees the most valid pixels no earlier
@@ -13,8 +13,8 @@ quadtree that solves block corners and only the blocks across the image circle's
 the planner's samples are unprojected once, without solid angles (every sample weighs 1); samples are
 grouped in tiles, and a tile whose cone of rays misses a patch, or lies inside it, is decided as a whole, so
 only the tiles across a patch's border are tested sample by sample (``_inside``), with the same float32
-products as the dense test (``_project_to_patch``); the greedy runs on integer counts by tile; shapes are
-tried tallest first and the search stops once one reaches the target (no shorter one can win). The
+products as one dense product of every sample and every patch; the greedy runs on integer counts by tile;
+shapes are tried tallest first and the search stops once one reaches the target (no shorter one can win). The
 coverage figures use the tiles too, and each sample's solid angle from its grid neighbours' rays (the
 half-pixel differences only near the border of the valid pixels, ``_samples``).
 
@@ -269,24 +269,6 @@ def _samples(camera: Camera, mask: np.ndarray, count: int = _SAMPLES, solid: Opt
     return _Samples(rays[ok], omega[ok], grid_xy[ok], step)
 
 
-def _samples_reference(camera: Camera, mask: np.ndarray, count: int = _SAMPLES) -> _Samples:
-    """``_samples`` with ``solid="exact"`` as five separate unprojections (the tests' reference)."""
-    H, W = mask.shape
-    n_valid = int(mask.sum())
-    step = max(1, int(math.sqrt(n_valid / count)))
-    ys, xs = np.nonzero(mask[::step, ::step])
-    xy = np.stack([xs * step, ys * step], axis=1).astype(np.float64)
-    rays, ok = camera.unproject(xy)
-    h = 0.5
-    rx0, _ = camera.unproject(xy - [h, 0.0])
-    rx1, _ = camera.unproject(xy + [h, 0.0])
-    ry0, _ = camera.unproject(xy - [0.0, h])
-    ry1, _ = camera.unproject(xy + [0.0, h])
-    omega = np.linalg.norm(np.cross(rx1 - rx0, ry1 - ry0), axis=1) * step * step
-    keep = ok & np.isfinite(omega)
-    return _Samples(rays[keep], np.where(keep, omega, 0.0)[keep], np.stack([xs, ys], axis=1)[keep], step)
-
-
 def _tiles(samples: _Samples, side: int = _TILE) -> _Tiles:
     """``_Tiles`` of the samples (blocks of ``side`` x ``side`` positions of their subsample grid)."""
     gx, gy = samples.grid[:, 0] // side, samples.grid[:, 1] // side
@@ -308,7 +290,7 @@ def _tiles(samples: _Samples, side: int = _TILE) -> _Tiles:
 
 def _frustum_planes(K_patch: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(5, 3) unit inward normals n (patch frame) of a patch's pyramid of rays q: inside iff n . q >= 0 for all
-    five (the four sides of ``_project_to_patch``'s test and q_z > 0)."""
+    five (the four sides of ``_inside_block``'s test and q_z > 0)."""
     h, w = size
     f, cu, cv = K_patch[0, 0], K_patch[0, 2], K_patch[1, 2]
     n = np.array([[f, 0.0, 0.5 + cu], [-f, 0.0, w - 0.5 - cu], [0.0, f, 0.5 + cv], [0.0, -f, h - 0.5 - cv],
@@ -386,23 +368,12 @@ class _Incidence:
                 out[members] += block.sum(axis=0).astype(np.int64)
         return out
 
-    def dense(self) -> np.ndarray:
-        """(M, S) bool in the samples' own order (the tests' view)."""
-        t = self.tiles
-        out = np.zeros((self.full.shape[0], len(t.order)), dtype=bool)
-        for k in range(len(t.bounds) - 1):
-            cols = t.order[t.bounds[k] : t.bounds[k + 1]]
-            out[np.ix_(self.owners[k], cols)] = True
-            if self.blocks[k] is not None:
-                out[np.ix_(self.members[k], cols)] = self.blocks[k].T > 0
-        return out
-
 
 def _inside(R: np.ndarray, K_patch: np.ndarray, size: tuple[int, int], samples: _Samples, tiles: _Tiles
             ) -> _Incidence:
     """Which samples fall inside each of M patches (R (M, 3, 3), one K_patch), as ``_Incidence``: the values of
-    ``_project_to_patch``; a tile is tested sample by sample only against the patches whose pyramid its cone
-    meets but does not lie in (``_tile_hits``)."""
+    the dense float32 product of every sample and patch (``_inside_block``); a tile is tested sample by sample
+    only against the patches whose pyramid its cone meets but does not lie in (``_tile_hits``)."""
     rays32 = samples.rays[tiles.order].astype(np.float32)
     meets, full = _tile_hits(R, K_patch, size, tiles)
     part = meets & ~full
@@ -420,17 +391,6 @@ def _inside(R: np.ndarray, K_patch: np.ndarray, size: tuple[int, int], samples: 
         members.append(cand)
         owners.append(np.flatnonzero(full_t[t]))
     return _Incidence(tiles, full, part, blocks, members, owners)
-
-
-def _project_to_patch(R: np.ndarray, K_patch: np.ndarray, size: tuple[int, int], rays: np.ndarray) -> np.ndarray:
-    """(M, S) bool: which rays (S, 3) fall inside each of M patches (R (M, 3, 3), one K_patch), as one (S, 3M)
-    float32 product (the reference of ``_inside``; see ``_inside_block``)."""
-    h, w = size
-    f, cu, cv = K_patch[0, 0], K_patch[0, 2], K_patch[1, 2]
-    q = rays.astype(np.float32) @ R.reshape(-1, 3).T.astype(np.float32)
-    qx, qy, qz = (q[:, k::3].T for k in range(3))
-    return ((qz > 0) & (f * qx >= (-0.5 - cu) * qz) & (f * qx < (w - 0.5 - cu) * qz)
-            & (f * qy >= (-0.5 - cv) * qz) & (f * qy < (h - 0.5 - cv) * qz))
 
 
 def _admissible(camera: Camera, mask: np.ndarray, R: np.ndarray, K_patch: np.ndarray, size: tuple[int, int],
@@ -462,7 +422,7 @@ def _admissible(camera: Camera, mask: np.ndarray, R: np.ndarray, K_patch: np.nda
 def make_ray_patch(camera: Camera, direction, size: tuple[int, int], focal: float, *, down=DEFAULT_DOWN,
                    roll: float = 0.0):
     """The ``PatchCamera`` of an (h, w) patch at f' looking along the source ray ``direction``, upright about
-    ``down`` then turned by ``roll`` radians about its axis (as ``layout.make_patch``); ``H`` is None."""
+    ``down`` then turned by ``roll`` radians about its axis (as ``patch.make_patch``); ``H`` is None."""
     d = np.asarray(direction, np.float64).reshape(3)
     R = rotations_z(np.array([float(roll)]))[0] @ rotations_toward_rays(d[None], down,
                                                                          np.array([math.atan2(d[0], d[2])]))[0]
@@ -485,8 +445,8 @@ def admissible_directions(camera: Camera, directions: np.ndarray, size: tuple[in
 
 def _greedy(inside: _Incidence, target: float, count: Optional[int]) -> tuple[list[int], float]:
     """Indices of greedily chosen patches of ``inside`` (every sample weighing 1) and the share of the samples
-    they cover: integer counts by tile, the same choices and share as ``_greedy_reference`` of
-    ``inside.dense()`` with unit weights."""
+    they cover: each step takes the patch that sees the most samples no earlier patch sees, until ``target`` of
+    them are seen or the best adds under ``_MIN_GAIN`` (or ``count`` patches); integer counts by tile."""
     tiles = inside.tiles
     total = float(len(tiles.order))
     covered = np.zeros(len(tiles.order), dtype=bool)
@@ -518,30 +478,6 @@ def _greedy(inside: _Incidence, target: float, count: Optional[int]) -> tuple[li
             if block is not None:
                 gains[inside.members[t]] -= block[new].sum(axis=0)  # exact: integer counts below 2**24
         share = float(n_covered / total)
-        gains[k] = -1.0
-    return chosen, share
-
-
-def _greedy_reference(inside: np.ndarray, weights: np.ndarray, target: float, count: Optional[int]
-                      ) -> tuple[list[int], float]:
-    """Indices of greedily chosen candidates and the share of ``weights`` they cover (the tests' reference)."""
-    total = float(weights.sum())
-    covered = np.zeros(inside.shape[1], dtype=bool)
-    gains = inside.astype(np.float64) @ weights
-    chosen: list[int] = []
-    limit = _MAX_PATCHES if count is None else count
-    share = 0.0
-    while len(chosen) < limit:
-        k = int(np.argmax(gains))
-        if count is None and (gains[k] / total < _MIN_GAIN or share >= target):
-            break
-        if gains[k] <= 0 and count is None:
-            break
-        chosen.append(k)
-        new = inside[k] & ~covered
-        covered |= new
-        share = float(weights[covered].sum() / total)
-        gains -= inside[:, new].astype(np.float64) @ weights[new]
         gains[k] = -1.0
     return chosen, share
 
@@ -593,18 +529,8 @@ def fov_coverage(camera: Camera, patches, mask: Optional[np.ndarray] = None) -> 
         if idx.size:
             seen[idx] |= _inside_block(rays32[idx], p.R[None], p.K, p.size)[:, 0]
     seen_at = np.empty_like(seen)
-    seen_at[tiles.order] = seen  # the reference's order: the same sums
+    seen_at[tiles.order] = seen  # the samples' own order: the same sums as testing them one by one
     return float(seen_at.mean()), float(s.solid_angle[seen_at].sum() / s.solid_angle.sum())
-
-
-def _fov_coverage_reference(camera: Camera, patches, mask: np.ndarray) -> tuple[float, float]:
-    """``fov_coverage`` testing every sample against every patch, with ``_samples_reference`` (the tests'
-    reference)."""
-    s = _samples_reference(camera, mask, _COVERAGE_SAMPLES)
-    seen = np.zeros(len(s.rays), dtype=bool)
-    for p in patches:
-        seen |= _project_to_patch(p.R[None], p.K, p.size, s.rays)[0]
-    return float(seen.mean()), float(s.solid_angle[seen].sum() / s.solid_angle.sum())
 
 
 def plan_fov_layout(

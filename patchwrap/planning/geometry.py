@@ -1,10 +1,10 @@
-"""Patch-camera geometry: rotations toward a patch centre, homographies, rays and depth between frames.
+"""Patch-camera geometry: rotations toward a patch centre or along a ray, homographies, rays and footprints.
 
 Convention (every function here): pixel centres at integer coordinates, an image of width W spans
 x in [-0.5, W - 0.5]; camera frames x right, y down, z forward; a patch camera shares the image
 camera's optical centre (X_patch = R_patch_from_image X_image). Matrices are float64 numpy arrays;
 per-pixel work takes torch tensors of any float dtype. Depth is z-depth in metres. A non-pinhole source
-camera (``patchwrap.cameras``) has unit rays instead of K^-1 p; its patch cameras are ``rotation_toward_ray``.
+camera (``patchwrap.cameras``) has unit rays instead of K^-1 p; its patch cameras are ``rotations_toward_rays``.
 """
 
 from __future__ import annotations
@@ -22,12 +22,9 @@ __all__ = [
     "homography_image_to_patch",
     "pixel_grid",
     "pixel_rays",
-    "depth_ratio",
     "patch_corners",
     "footprint",
-    "fraction_outside",
     "DEFAULT_DOWN",
-    "rotation_toward_ray",
     "rotations_toward_rays",
     "patch_pixel_rays",
     "patch_border_points",
@@ -118,18 +115,6 @@ def pixel_rays(K: np.ndarray, xy: torch.Tensor) -> torch.Tensor:
     return xy @ Kinv[:, :2].T + Kinv[:, 2]
 
 
-def depth_ratio(R_patch_from_image: np.ndarray, K_image: np.ndarray, xy_image: torch.Tensor) -> torch.Tensor:
-    """r_z = (R K_image^-1 p)_z for image pixels xy (..., 2): z_patch = z_image * r_z at that pixel.
-
-    Convention: z-depths of one 3D point in the two frames; the point is in front of the patch
-    camera iff r_z > 0. Prediction to image is z_image = z_patch / r_z, ground truth to patch
-    z_patch = z_image * r_z (DESIGN.md, depth between frames).
-    """
-    row = np.asarray(R_patch_from_image, np.float64)[2] @ np.linalg.inv(np.asarray(K_image, np.float64))
-    r = torch.as_tensor(row, dtype=xy_image.dtype, device=xy_image.device)
-    return xy_image @ r[:2] + r[2]
-
-
 def patch_corners(size: tuple[int, int]) -> np.ndarray:
     """The four outer corners of an (h, w) patch, (4, 2), clockwise from the top-left.
 
@@ -153,41 +138,15 @@ def footprint(H_image_to_patch: np.ndarray, size: tuple[int, int]) -> tuple[np.n
         return q[:, :2] / q[:, 2:3], in_front
 
 
-def fraction_outside(
-    H_image_to_patch: np.ndarray, size: tuple[int, int], image_size: tuple[int, int], samples: int = 48
-) -> float:
-    """Fraction of an (h, w) patch whose pixels fall outside an (H, W) image (or behind its camera).
-
-    Estimated on a regular ``samples`` x ``samples`` grid of patch points (cell centres).
-    """
-    h, w = size
-    H_img, W_img = image_size
-    gy = (np.arange(samples) + 0.5) / samples * h - 0.5
-    gx = (np.arange(samples) + 0.5) / samples * w - 0.5
-    X, Y = np.meshgrid(gx, gy)
-    q = np.stack([X.ravel(), Y.ravel(), np.ones(X.size)], axis=1) @ np.linalg.inv(H_image_to_patch).T
-    front = q[:, 2] > 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = q[:, 0] / q[:, 2]
-        y = q[:, 1] / q[:, 2]
-    inside = front & (x >= -0.5) & (x <= W_img - 0.5) & (y >= -0.5) & (y <= H_img - 0.5)
-    return float(1.0 - inside.mean())
-
-
-def rotation_toward_ray(direction, down=DEFAULT_DOWN, azimuth: float = 0.0) -> np.ndarray:
-    """R_patch_from_source of an upright patch camera looking along the source ray ``direction`` (3,).
+def rotations_toward_rays(directions: np.ndarray, down=DEFAULT_DOWN, azimuths: Optional[np.ndarray] = None) -> np.ndarray:
+    """R_patch_from_source (M, 3, 3) of upright patch cameras looking along M source rays ``directions`` (M, 3).
 
     Convention: rows (x', y', d) with d = normalise(direction), x' = normalise(g x d) and y' = d x x',
     g = ``down`` (default the source's +y: for a pinhole source this is the "upright" R of
     ``rotation_toward``). Within 1 degree of +-g, where g x d vanishes, x' is the limit along the
-    horizontal direction of ``azimuth`` (radians, about g, 0 = the source's +z): the patch still has a
-    defined roll at the poles of a panorama.
+    horizontal direction of the patch's azimuth (``azimuths`` (M,) radians, about g, 0 = the source's +z;
+    default 0): the patch still has a defined roll at the poles of a panorama.
     """
-    return rotations_toward_rays(np.asarray(direction, np.float64)[None], down, np.array([azimuth]))[0]
-
-
-def rotations_toward_rays(directions: np.ndarray, down=DEFAULT_DOWN, azimuths: Optional[np.ndarray] = None) -> np.ndarray:
-    """``rotation_toward_ray`` for M directions (M, 3) at once (and M azimuths, radians): (M, 3, 3)."""
     d = np.asarray(directions, np.float64).reshape(-1, 3)
     n = np.linalg.norm(d, axis=1, keepdims=True)
     if not np.all(np.isfinite(d)) or np.any(n <= 0):

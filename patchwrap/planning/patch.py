@@ -1,4 +1,5 @@
-"""Patch cameras and layouts: what the planners produce and extraction and merging read.
+"""Patch cameras and layouts: what the planners produce and extraction and merging read, one patch camera of a
+pinhole source (``make_patch``) and the image pixels a homography layout sees (``coverage_mask``).
 
 Convention: source pixels with integer centres; patch sizes (h, w); K, R, H float64 3x3 with R =
 R_patch_from_image and H = K_patch R K_image^-1 (image to patch pixels) for pinhole sources; a patch of
@@ -7,6 +8,7 @@ any other camera (a ray layout) has H = None and is mapped through the source ca
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Literal, Optional
@@ -14,10 +16,19 @@ from typing import Literal, Optional
 import numpy as np
 import torch
 
-from ..cameras import Camera, Pinhole
-from .geometry import DEFAULT_DOWN, Rotation, footprint, patch_border_points
+from ..cameras import Camera, Intrinsics, Pinhole
+from .geometry import (
+    DEFAULT_DOWN,
+    Rotation,
+    footprint,
+    homography_image_to_patch,
+    patch_border_points,
+    patch_intrinsics,
+    rotation_toward,
+    rotations_z,
+)
 
-__all__ = ["Method", "PatchCamera", "PatchLayout", "patch_outline"]
+__all__ = ["Method", "PatchCamera", "PatchLayout", "patch_outline", "make_patch", "coverage_mask", "inside_patch"]
 
 Method = Literal["warp", "crop", "full", "undistort"]
 
@@ -166,11 +177,63 @@ class PatchLayout:
                 f"{seen} covering {100 * self.coverage:.1f}% of {what}")
 
 
-
-
 def patch_outline(camera: Camera, patch: PatchCamera, samples: int = 16) -> np.ndarray:
     """The border of a patch in the source image, (P, 2) pixels (points the camera cannot see left out)."""
     pts = patch_border_points(patch.size, samples)
     r = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ np.linalg.inv(patch.K).T @ patch.R
     xy, ok = camera.project(r)
     return xy[ok]
+
+
+def make_patch(
+    K_image: np.ndarray, center: tuple[float, float], size: tuple[int, int], *, method: Method = "warp",
+    focal: Optional[float] = None, rotation: Rotation = "upright", roll: float = 0.0,
+) -> PatchCamera:
+    """The patch camera of one patch centred at image point ``center``.
+
+    Convention: warp patches get K_patch = ``patch_intrinsics`` (principal point ((w-1)/2, (h-1)/2),
+    focal f', default the image fy) and R = R_z(roll) R_toward: ``roll`` (radians) turns the patch about its
+    optical axis after it is aimed at the centre (R_z(a) = [[cos a, -sin a, 0], [sin a, cos a, 0],
+    [0, 0, 1]]; with y down a positive roll turns the content clockwise on screen), a training
+    augmentation that keeps one resampling. Crop patches snap the centre so that the patch's top-left
+    pixel is the integer image pixel (x0, y0), with K_patch = K.cropped(x0, y0), R = I (no roll).
+    """
+    K_image = np.asarray(K_image, np.float64)
+    h, w = size
+    if method == "warp":
+        f = float(K_image[1, 1]) if focal is None else float(focal)
+        K_patch = patch_intrinsics(size, f)
+        R = rotations_z(np.array([float(roll)]))[0] @ rotation_toward(K_image, center, rotation)
+        return PatchCamera((float(center[0]), float(center[1])), (h, w), K_patch, R,
+                           homography_image_to_patch(K_patch, R, K_image))
+    if roll != 0.0:
+        raise ValueError(f"roll needs method='warp' (a crop has R = I), got roll={roll!r} with method={method!r}")
+    x0 = int(math.floor(center[0] - (w - 1) / 2 + 0.5))
+    y0 = int(math.floor(center[1] - (h - 1) / 2 + 0.5))
+    K_patch = Intrinsics.from_matrix(K_image).cropped(x0, y0).numpy()
+    H = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])  # = K_patch K_image^-1, exactly
+    return PatchCamera((x0 + (w - 1) / 2, y0 + (h - 1) / 2), (h, w), K_patch, np.eye(3), H, crop_offset=(x0, y0))
+
+
+def coverage_mask(layout: PatchLayout, step: int = 1) -> np.ndarray:
+    """Boolean map of the image pixels (every ``step``-th) that some patch sees, (H // step, W // step)."""
+    H_img, W_img = layout.image_size
+    ys = np.arange(0, H_img, step, dtype=np.float64)
+    xs = np.arange(0, W_img, step, dtype=np.float64)
+    X, Y = np.meshgrid(xs, ys)
+    pts = np.stack([X, Y, np.ones_like(X)], axis=-1)
+    seen = np.zeros(X.shape, dtype=bool)
+    for p in layout.patches:
+        seen |= inside_patch(pts @ p.H.T, p.size)
+    return seen
+
+
+def inside_patch(q: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Whether homogeneous patch points q (..., 3) (H times image points) fall inside an (h, w) patch, in front of
+    the camera: the rasterising rule of ``coverage_mask`` and of the planner's coverage. (...) bool."""
+    h, w = size
+    z = q[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = q[..., 0] / z
+        v = q[..., 1] / z
+    return (z > 0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
