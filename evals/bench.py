@@ -290,12 +290,12 @@ def grid_case(size: tuple[int, int], quick: bool) -> Case:
 def clear_planner_memo() -> None:
     """Forget what a first call would not know: the planner's interval memo and the per-layout geometry."""
     from patchwrap.planning import intervals
-    from patchwrap.sampling import geometry as layout_geometry
+    from patchwrap.sampling.geometry_cache import GEOMETRY_CACHE
 
     memo = getattr(intervals, "_INTERVALS", None)
     if memo is not None and hasattr(memo, "clear"):
         memo.clear()
-    layout_geometry.GEOMETRY_CACHE.clear()
+    GEOMETRY_CACHE.clear()
 
 
 def batch_for(patch: tuple[int, int]) -> int:

@@ -16,6 +16,7 @@ from patchwrap.cameras import Camera, Equirectangular, Fisheye, OpenCV, Pinhole,
 from patchwrap.evals.datasets import ManifestDataset
 from patchwrap.finetune.data import PatchDataset
 from patchwrap.planning.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
+from patchwrap.sampling.geometry_cache import GEOMETRY_CACHE
 from patchwrap.synthetic import DistanceOracle, render_scene, scene_distance
 
 
@@ -478,6 +479,7 @@ def test_the_per_camera_work_is_done_once_not_per_sample(monkeypatch):
     valid_mask, pixel_rays = Camera.valid_mask, Camera.pixel_rays
     monkeypatch.setattr(Camera, "valid_mask", lambda self: seen.add(id(self)) or valid_mask(self))
     monkeypatch.setattr(Camera, "pixel_rays", lambda self, **kw: rays.append(id(self)) or pixel_rays(self, **kw))
+    GEOMETRY_CACHE.clear()  # the camera's rays are cached by content: an earlier test may hold this camera's
     ds = PatchDataset(Reader(), patch_size=(48, 64), patches_per_image=6, seed=0, cache_size=1)
     samples = [ds[i] for i in (0, 6, 1, 7, 2, 8, 3, 9)]  # the items alternate: each is read again and again
     assert all(int((s["depth"] > 0).sum()) > 20 for s in samples)

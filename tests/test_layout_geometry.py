@@ -16,7 +16,8 @@ from patchwrap.merging.geometry import merge_geometry
 from patchwrap.merging.merge import merge_patches
 from patchwrap.planning.plan import _plan_layout
 from patchwrap.sampling.extract import extract_patch_batch
-from patchwrap.sampling.geometry import GEOMETRY_CACHE, sampling_geometry
+from patchwrap.sampling.geometry import sampling_geometry
+from patchwrap.sampling.geometry_cache import GEOMETRY_CACHE
 from patchwrap.wrapper import predict_patches
 
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])

@@ -3,7 +3,7 @@
 A layout fixes, for every source pixel a patch reaches, the patch pixel it reads back, its Gaussian weight and
 the factor from patch z-depth to the output depth. None of it depends on the predicted depths, so it is built
 once per (layout, device, dtype, weight, depth kind), in float64, stored in the working dtype and kept in
-``GEOMETRY_CACHE`` (``patchwrap.sampling.geometry``).
+``GEOMETRY_CACHE`` (``patchwrap.sampling.geometry_cache``).
 
 Convention: source and patch pixels with integer centres. Homography layouts: q = H p for source pixel p,
 u = (q_x, q_y) / q_z, r_z = q_z (z = z' / r_z); ray layouts: q = R rhat with rhat the unit ray of p
@@ -23,7 +23,7 @@ import torch
 
 from ..planning.geometry import footprint
 from ..planning.patch import PatchLayout
-from ..sampling.geometry import cached_geometry, tensor_bytes
+from ..sampling.geometry_cache import cached_geometry, tensor_bytes
 from ..sampling.rays import patch_boxes, source_rays
 from .depth_kinds import DepthKind, depth_kind_factor
 

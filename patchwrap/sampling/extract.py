@@ -98,7 +98,7 @@ def extract_patch_batch(
     cache: bool = True,
 ) -> PatchBatch:
     """``extract_patches`` for (B, 3, H, W) and B layouts, with the validity of every patch pixel. The sampling
-    geometry comes from ``layout_geometry.GEOMETRY_CACHE`` (``cache=False``: built for this call only)."""
+    geometry comes from ``GEOMETRY_CACHE`` (``cache=False``: built for this call only)."""
     _check_layouts(images, layouts)
     B, C, H_img, W_img = images.shape
     counts = [len(lay) for lay in layouts]

@@ -2,8 +2,8 @@
 
 A layout fixes, for every patch pixel, the source point it samples and whether it sees the source. None of it
 depends on the image, so it is built once per (layout, device, dtype), in float64, stored in the working dtype
-and kept in ``GEOMETRY_CACHE``, a bounded ``ToleranceCache`` under the layout's content, with the merge's
-geometry (``patchwrap.merging.geometry``): a second ``predict`` with the same camera does one ``grid_sample``
+and kept in ``GEOMETRY_CACHE`` (``patchwrap.sampling.geometry_cache``) under the layout's content, with the
+merge's geometry (``patchwrap.merging.geometry``): a second ``predict`` with the same camera does one ``grid_sample``
 per batch and one accumulation pass, nothing else (MONAI's cached importance map, extended to geometry).
 
 Convention: source and patch pixels with integer centres; ``grid_sample`` with ``align_corners=False`` reads
@@ -13,52 +13,18 @@ the source camera (``patchwrap.sampling.rays``).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Optional
 
 import numpy as np
 import torch
 
-from ..cache import ToleranceCache
-from ..cameras import camera_cache_key
 from ..planning.geometry import pixel_grid
 from ..planning.patch import PatchCamera, PatchLayout
+from .geometry_cache import cached_geometry, tensor_bytes
 from .rays import patch_source_points
 
-__all__ = ["SamplingGeometry", "sampling_geometry", "sample_points", "layout_cache_key", "cached_geometry",
-           "GEOMETRY_CACHE"]
-
-#: Geometry of recently used layouts (sampling and merge), at most 16 entries and 2 GiB (the newest entry always
-#: stays).
-GEOMETRY_CACHE: ToleranceCache[Any] = ToleranceCache(16, max_bytes=2 << 30)
-
-
-def layout_cache_key(layout: PatchLayout) -> tuple[Hashable, tuple[np.ndarray, ...]]:
-    """(exact part, float arrays) of a layout's content for ``ToleranceCache``: sizes, method, patch count, crop
-    offsets and the camera model are exact; K, the patch intrinsics and rotations and the camera's parameters are
-    compared within the cache's relative tolerance. Kept on the layout (it never changes)."""
-    key = layout.__dict__.get("_content_key")
-    if key is None:
-        cam_exact, cam_arrays = camera_cache_key(layout.camera) if layout.camera is not None else (None, ())
-        crops = tuple(p.crop_offset for p in layout.patches) if layout.patches[0].is_crop else None
-        exact = (tuple(layout.image_size), tuple(layout.patch_size), layout.method, len(layout), crops, cam_exact)
-        arrays = (np.asarray(layout.K, np.float64), np.stack([p.K for p in layout.patches]),
-                  np.stack([p.R for p in layout.patches]), *cam_arrays)
-        key = (exact, arrays)
-        object.__setattr__(layout, "_content_key", key)
-    return key
-
-
-def cached_geometry(layout: PatchLayout, what: Hashable, build: Callable[[], Any], cache: bool) -> Any:
-    if not cache:
-        return build()
-    exact, arrays = layout_cache_key(layout)
-    return GEOMETRY_CACHE.get((what, exact), arrays, build)
-
-
-def tensor_bytes(*tensors: Optional[torch.Tensor]) -> int:
-    return sum(t.numel() * t.element_size() for t in tensors if t is not None)
+__all__ = ["SamplingGeometry", "sampling_geometry", "sample_points"]
 
 
 def _crop_overlap(p: PatchCamera, image_size: tuple[int, int]) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
@@ -115,7 +81,7 @@ def _homography_points(layout: PatchLayout, device) -> tuple[torch.Tensor, torch
 def sample_points(layout: PatchLayout, device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Source pixels read by every patch pixel (N, h, w, 2) float64 and whether each sees the source (N, h, w):
     through H^-1 for homography layouts (inside [-0.5, W - 0.5] x [-0.5, H - 0.5], in front), through rays for
-    ray layouts (``ray_maps.patch_source_points``)."""
+    ray layouts (``rays.patch_source_points``)."""
     if layout.is_ray:
         return patch_source_points(layout, device)
     H_img, W_img = layout.image_size

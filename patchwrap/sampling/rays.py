@@ -4,8 +4,9 @@ A ray layout (``PatchLayout.is_ray``) maps patch pixels to the source through ra
 K'^-1 p' -> source ray R^T K'^-1 p' -> source pixel ``camera.project``; and back: source pixel ->
 unit ray rhat (``camera.unproject``, an iterative solve for distorted models) -> patch frame q = R rhat
 -> patch coordinate u = pi(K' q) where q_z > 0. None of it depends on the image: the source rays and their
-validity are computed once per camera and kept on it, the sampling points and each patch's box of source
-pixels once per layout and kept on the layout.
+validity are computed once per source camera (and device) and kept in ``GEOMETRY_CACHE`` under the camera's
+content, shared by every layout of that camera; the sampling points and each patch's box of source pixels once
+per layout, under the layout's content.
 
 Convention: source and patch pixels with integer centres; rays in the source frame (x right, y down, z
 forward); R = R_patch_from_source; float64 for geometry.
@@ -14,73 +15,74 @@ forward); R = R_patch_from_source; float64 for geometry.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from ..planning.geometry import patch_pixel_rays
+from .geometry_cache import cached_geometry, cached_source_geometry, device_name, tensor_bytes
 
 if TYPE_CHECKING:
     from ..planning.patch import PatchLayout
 
-__all__ = ["source_rays", "source_valid", "patch_source_points", "patch_boxes"]
+__all__ = ["source_rays", "source_valid", "patch_source_points", "patch_boxes", "SourceRays", "PatchPoints"]
 
 
-def _cache_on(owner: object, name: str) -> dict:
-    cache = owner.__dict__.get(name)
-    if cache is None:
-        cache = {}
-        object.__setattr__(owner, name, cache)
-    return cache
+@dataclass(frozen=True, eq=False)
+class SourceRays:
+    """Unit rays (H, W, 3) float64 of every source pixel and whether each sees the scene (H, W) bool, on one device."""
+
+    rays: torch.Tensor
+    valid: torch.Tensor
+
+    @property
+    def nbytes(self) -> int:
+        return tensor_bytes(self.rays, self.valid)
 
 
-def _cache(layout: PatchLayout) -> dict:
-    """What depends on the patches (sampling points, boxes): kept on the layout."""
-    return _cache_on(layout, "_ray_cache")
+@dataclass(frozen=True, eq=False)
+class PatchPoints:
+    """Source pixels read by every patch pixel (N, h, w, 2) float64 and whether each sees the scene (N, h, w)."""
 
+    xy: torch.Tensor
+    ok: torch.Tensor
 
-def _camera_cache(layout: PatchLayout) -> dict:
-    """What depends on the source camera only (valid pixels, rays): kept on the camera, so every layout of one
-    camera (a training set draws a new one-patch layout per sample) shares it."""
-    return _cache_on(layout.camera, "_source_geometry") if layout.camera is not None else _cache(layout)
+    @property
+    def nbytes(self) -> int:
+        return tensor_bytes(self.xy, self.ok)
 
 
 def source_valid(layout: PatchLayout) -> np.ndarray:
-    """(H, W) bool: the source pixels that see the scene (``camera.valid_mask()``), cached on the camera."""
-    cache = _camera_cache(layout)
-    if "valid" not in cache:
-        cache["valid"] = layout.source_camera.valid_mask()
-    return cache["valid"]
+    """(H, W) bool: the source pixels that see the scene (``camera.valid_mask()``), cached per source camera."""
+    return cached_source_geometry(layout, ("valid",), lambda: layout.source_camera.valid_mask())
 
 
 def source_rays(layout: PatchLayout, device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit rays (H, W, 3) float64 of every source pixel and their validity (H, W) (``source_valid``), cached
-    per device on the camera."""
-    cache = _camera_cache(layout)
-    key = ("rays", str(torch.device(device) if device is not None else torch.device("cpu")))
-    if key not in cache:
-        cpu = ("rays", "cpu")
-        if cpu not in cache:
-            rays, ok = layout.source_camera.pixel_rays(dtype=torch.float64)
-            valid = ok & torch.as_tensor(source_valid(layout))
-            cache[cpu] = (rays, valid)
-        rays, valid = cache[cpu]
-        cache[key] = (rays.to(device), valid.to(device))
-    return cache[key]
+    per source camera and device (another device's copy made from the CPU one)."""
+    name = device_name(device)
+    got = cached_source_geometry(layout, ("rays", name), lambda: _source_rays(layout, device, name))
+    return got.rays, got.valid
+
+
+def _source_rays(layout: PatchLayout, device, name: str) -> SourceRays:
+    if name != "cpu":
+        rays, valid = source_rays(layout, "cpu")
+        return SourceRays(rays.to(device), valid.to(device))
+    rays, ok = layout.source_camera.pixel_rays(dtype=torch.float64)
+    return SourceRays(rays, ok & torch.as_tensor(source_valid(layout)))
 
 
 def patch_source_points(layout: PatchLayout, device=None, dtype: torch.dtype = torch.float64
                         ) -> tuple[torch.Tensor, torch.Tensor]:
     """Source pixels read by every patch pixel, (N, h, w, 2), and whether each sees the scene (N, h, w): in the
     camera's domain, in the image, and all 2 x 2 source pixels its bilinear read touches valid (mask, image
-    circle; clamped at the image border as ``grid_sample``'s border padding)."""
-    cache = _cache(layout)
-    key = ("points", str(torch.device(device) if device is not None else torch.device("cpu")))
-    if key not in cache:
-        cache[key] = _patch_source_points(layout, device)
-    xy, ok = cache[key]
-    return xy.to(dtype), ok
+    circle; clamped at the image border as ``grid_sample``'s border padding); cached per layout and device."""
+    name = device_name(device)
+    got = cached_geometry(layout, ("points", name), lambda: PatchPoints(*_patch_source_points(layout, device)))
+    return got.xy.to(dtype), got.ok
 
 
 def _patch_source_points(layout: PatchLayout, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,13 +112,14 @@ def _patch_source_points(layout: PatchLayout, device) -> tuple[torch.Tensor, tor
     return torch.stack(xys), torch.stack(oks)
 
 
-def patch_boxes(layout: PatchLayout) -> list[tuple[int, int, int, int]]:
+def patch_boxes(layout: PatchLayout) -> tuple[tuple[int, int, int, int], ...]:
     """Per patch, the half-open box (x0, x1, y0, y1) of source pixels it can reach: the bounds of a 33 x 33
     grid of its pixels projected into the source, widened by the grid's spacing; the full width where a
-    panorama's patch crosses the longitude seam, the full height side where it sees a pole."""
-    cache = _cache(layout)
-    if "boxes" in cache:
-        return cache["boxes"]
+    panorama's patch crosses the longitude seam, the full height side where it sees a pole. Cached per layout."""
+    return cached_geometry(layout, ("boxes",), lambda: _patch_boxes(layout))
+
+
+def _patch_boxes(layout: PatchLayout) -> tuple[tuple[int, int, int, int], ...]:
     cam = layout.source_camera
     H, W = cam.image_size
     boxes = []
@@ -154,5 +157,4 @@ def patch_boxes(layout: PatchLayout) -> list[tuple[int, int, int, int]]:
                         y0, y1 = (min(y0, -1.0), y1) if pole_y == 0.0 else (y0, max(y1, H + 1.0))
         boxes.append((int(np.clip(math.floor(x0), 0, W)), int(np.clip(math.ceil(x1) + 1, 0, W)),
                       int(np.clip(math.floor(y0), 0, H)), int(np.clip(math.ceil(y1) + 1, 0, H))))
-    cache["boxes"] = boxes
-    return boxes
+    return tuple(boxes)
