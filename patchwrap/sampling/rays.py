@@ -1,4 +1,4 @@
-"""Per-layout ray geometry of non-pinhole sources: what extraction and merging read, computed once per layout.
+"""Ray geometry of non-pinhole sources: what extraction and merging read, computed once per camera or layout.
 
 A ray layout (``PatchLayout.is_ray``) maps patch pixels to the source through rays: patch pixel p' -> ray
 K'^-1 p' -> source ray R^T K'^-1 p' -> source pixel ``camera.project``; and back: source pixel ->
