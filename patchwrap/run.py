@@ -27,7 +27,8 @@ from .model.adapter import PatchModel
 from .model.constraints import InputConstraints
 from .model.model_input import InputTransform, plan_model_input
 from .options import InvalidDepth, PlanOptions
-from .planning.layout import PatchLayout, input_scale
+from .planning.patch import PatchLayout
+from .planning.plan import input_scale
 from .sampling.extract import fill_values, sample_patches, source_for_sampling
 from .sampling.geometry import SamplingGeometry, sampling_geometry
 from .validation import check_image_range

@@ -27,7 +27,8 @@ from .model.adapter import CallableAdapter, as_patch_model, model_device
 from .model.constraints import InputConstraints
 from .planning.fov import DEFAULT_UNDISTORT_FOV
 from .planning.geometry import DEFAULT_DOWN, Rotation
-from .planning.layout import Method, PatchLayout, _plan_layout
+from .planning.patch import Method, PatchLayout
+from .planning.plan import _plan_layout
 from .run import WrapperSettings, predict_patches, warn_user
 from .validation import check_cameras_batch, check_image
 
