@@ -1,4 +1,4 @@
-"""Speed and accuracy of the camera models' per-pixel solve and of project / unproject (patchwrap/cameras/models.py).
+"""Speed and accuracy of the camera models' per-pixel solve and of project / unproject (patchwrap/cameras/).
 
 For three distorted cameras, the KITTI-360 image_02 MEI camera (1400x1400, from
 ../shared/data/kitti360_fisheye/manifest.json; its calibration written here when the data is absent), a

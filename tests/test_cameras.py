@@ -1,4 +1,4 @@
-"""Camera models beyond pinhole (patchwrap/cameras/models.py).
+"""Camera models beyond pinhole (patchwrap/cameras/: base, one module per model, distortion).
 
 Convention under test (DESIGN.md "Any camera"): pixel centres at integer coordinates; camera frame x
 right, y down, z forward; unit rays. References: cv2.projectPoints / cv2.undistortPoints (OpenCV),
@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from patchwrap import Intrinsics
-from patchwrap.cameras.models import (
+from patchwrap.cameras import (
     CAMERA_MODELS,
     PINHOLE_MAX_ANGLE,
     Camera,
@@ -29,10 +29,10 @@ from patchwrap.cameras.models import (
     Mei,
     OpenCV,
     Pinhole,
-    _distort_xy,
     as_camera,
     camera_from_dict,
 )
+from patchwrap.cameras.distortion import distort_radial_tangential_jacobian as _distort_xy
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -21,7 +21,8 @@ import cv2
 import numpy as np
 import yaml
 
-from .models import Camera, camera_from_dict
+from .base import Camera
+from .dict_form import camera_from_dict
 
 __all__ = [
     "COLMAP_MODELS",

@@ -71,13 +71,12 @@ class _CameraBlockError(ValueError):
 
 def _build_camera(block: dict[str, Any], image_size: Optional[tuple[int, int]] = None) -> Camera:
     """The Camera of a ``camera`` block; a pinhole block without a size takes ``image_size`` (H, W)."""
-    # _dict_fields: the keys each model takes (the table camera_from_dict checks them with)
-    from ..cameras.models import CAMERA_MODELS, _dict_fields, camera_from_dict
+    from ..cameras.dict_form import CAMERA_MODELS, camera_dict_fields, camera_from_dict
 
     model = block.get("model")
     if model not in CAMERA_MODELS:
         raise _CameraBlockError("camera", f"'model' must be one of {', '.join(SUPPORTED_CAMERA_MODELS)}, got {model!r}")
-    required, optional = _dict_fields(CAMERA_MODELS[model])
+    required, optional = camera_dict_fields(CAMERA_MODELS[model])
     d = dict(block)
     if model == "pinhole":  # the old schema: a pinhole block may leave the size to the image
         for key, n in (("width", 1), ("height", 0)):
