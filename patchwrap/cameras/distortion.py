@@ -68,7 +68,11 @@ def radial_factor_and_slope(r2: Any, k: Coefficients) -> tuple[Any, Any]:
 
 
 def radial_factor(r2: Any, k: Coefficients) -> Any:
-    """R(r2) of ``radial_factor_and_slope`` without its derivative."""
+    """R(r2) of ``radial_factor_and_slope`` without its derivative.
+
+    Convention: r2 = x^2 + y^2 of undistorted normalised points; the distorted point is R m plus the
+    tangential terms (``distort_radial_tangential``).
+    """
     k1, k2, k3, k4, k5, k6 = k
     if k4 == 0 and k5 == 0 and k6 == 0:
         return horner(r2, (1, k1, k2, k3))
@@ -176,7 +180,11 @@ def undistort_radial_tangential(md: Array, k: Coefficients, p: tuple[float, floa
 
 
 def corner_radius(fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> float:
-    """Largest normalised distance ((x - cx) / fx, (y - cy) / fy) of the image rectangle's corners."""
+    """Largest normalised distance ((x - cx) / fx, (y - cy) / fy) of the image rectangle's corners.
+
+    Convention: the corners of an image of width x height pixels are at (-0.5, -0.5) and (W - 0.5, H - 0.5)
+    (pixel centres at integer coordinates); the result is a distorted radius, which sizes the start tables.
+    """
     return max(
         math.hypot((x - cx) / fx, (y - cy) / fy)
         for x in (-0.5, width - 0.5)
@@ -222,7 +230,11 @@ def radial_tangential_start_table(k: Coefficients, p: tuple[float, float], r_lim
 
 
 def start_radial_tangential(mdx: Array, mdy: Array, table: Table) -> tuple[Array, Array]:
-    """Start of the radial-tangential undistortion: md scaled by the radial inverse's ratio r_u / r_d."""
+    """Start of the radial-tangential undistortion: md scaled by the radial inverse's ratio r_u / r_d.
+
+    Convention: md the distorted normalised points (components mdx, mdy); table from
+    ``radial_tangential_start_table``; the tangential terms are left to Newton's method.
+    """
     q = lookup(mdx * mdx + mdy * mdy, table)
     return mdx * q, mdy * q
 
@@ -242,8 +254,12 @@ def fast_undistort_radial_tangential(mdx: Array, mdy: Array, k: Coefficients, p:
 
 def beyond_radial_tangential(mdx: Array, mdy: Array, bound: float, focal: float) -> Optional[Callable[[Array], Array]]:
     """None, or hopeless(idx): True where the distorted point lies farther out than any point of the
-    monotonic disc distorts to (``bound``, plus twice the tolerance over the smaller focal length, pixels):
-    no valid solution exists there."""
+    monotonic disc distorts to: no valid solution exists there.
+
+    Convention: md (mdx, mdy) distorted normalised points, flat; bound the distorted radius of
+    ``radial_tangential_start_table`` (the result is None when it is inf), widened by twice the re-projection tolerance
+    (pixels) over focal, the smaller focal length; idx indexes md.
+    """
     if not math.isfinite(bound):
         return None
     bound += 2 * tolerance(mdx) / focal
@@ -278,7 +294,11 @@ def radial_tangential_grid_starts(intrinsics: tuple[float, float, float, float],
                                   k: Coefficients, p: tuple[float, float], table: Table,
                                   r_limit: float) -> Optional[StartsOfRows]:
     """Fast-path starts of every pixel of an image of size (H, W) with K = intrinsics (fx, fy, cx, cy):
-    ``solve_radial_tangential`` on the coarse grid of ``coarse_grid_starts``, bilinearly interpolated."""
+    ``solve_radial_tangential`` on the coarse grid of ``coarse_grid_starts``, bilinearly interpolated.
+
+    Convention: starts(r0, r1) gives the undistorted normalised (x, y) of the pixels of rows r0..r1-1,
+    row-major, pixel centres at integer coordinates; None for images too small to gain from it.
+    """
     fx, fy, cx, cy = intrinsics
 
     def solve(gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -300,17 +320,28 @@ def theta_d_kannala_brandt(theta: Any, k: Coefficients) -> Any:
 
 
 def theta_d_slope_kannala_brandt(theta: Any, k: Coefficients) -> Any:
-    """d theta_d / d theta of ``theta_d_kannala_brandt``."""
+    """d theta_d / d theta of ``theta_d_kannala_brandt``.
+
+    Convention: theta the off-axis angle (radians); theta_d is monotonic (a valid model) while this is > 0.
+    """
     return horner(theta * theta, (1, 3 * k[0], 5 * k[1], 7 * k[2], 9 * k[3]))
 
 
 def kannala_brandt_fold_angle(k: Coefficients) -> float:
-    """Off-axis angle (radians) up to which theta_d increases (pi when it does all the way)."""
+    """Off-axis angle (radians) up to which theta_d increases (pi when it does all the way).
+
+    Convention: a sweep of ``theta_d_slope_kannala_brandt`` over [0, pi], refined by bisection; rays beyond
+    it are invalid and it is the fisheye's default max_angle.
+    """
     return min(monotonic_limit(lambda t: theta_d_slope_kannala_brandt(t, k), _ANGLE_SWEEP), math.pi)
 
 
 def kannala_brandt_start_table(k: Coefficients, fold_angle: float, theta_d_max: float) -> Table:
-    """Start table of theta(theta_d) over [0, theta_d_max], theta_d_max = theta_d(fold_angle)."""
+    """Start table of theta(theta_d) over [0, theta_d_max], theta_d_max = theta_d(fold_angle).
+
+    Convention: nodes uniform in theta_d (normalised radius of the pixel), values the off-axis angle
+    (radians); a start for ``fast_undistort_kannala_brandt``, not a solution.
+    """
     return inverse_table(lambda t: theta_d_kannala_brandt(t, k), lambda t: theta_d_slope_kannala_brandt(t, k),
                          fold_angle, theta_d_max, squared=False)
 
@@ -373,7 +404,11 @@ def lift_mei(mx: Array, my: Array, xi: float) -> tuple[Array, Array, Array, Arra
 
 def mei_fold_angle(xi: float, r_limit: float) -> float:
     """Off-axis angle (radians) of MEI's first fold: the projection's (arccos(-1 / xi) for xi > 1, else
-    where Z + xi ||X|| reaches 0) or the distortion's monotonic radius r_limit, whichever comes first."""
+    where Z + xi ||X|| reaches 0) or the distortion's monotonic radius r_limit, whichever comes first.
+
+    Convention: r_limit is an undistorted normalised radius (``radial_monotonic_radius``), turned into an
+    angle by ``lift_mei``; rays beyond the fold are invalid and it is MEI's default max_angle.
+    """
     geometric = math.acos(-1.0 / xi) if xi > 1 else math.acos(-xi)
     r = r_limit
     if not math.isfinite(r) or 1 + (1 - xi * xi) * r * r < 0:
