@@ -78,7 +78,6 @@ class Camera:
             angle = self._default_max_angle()
         object.__setattr__(self, "max_angle", float(angle))
         object.__setattr__(self, "mask", mask_array(self.mask, self.image_size, f"{cls}.mask"))
-        self._check_fold()
 
     # -------------------------------------------------------------------------------- model hooks
 
@@ -90,9 +89,6 @@ class Camera:
 
     def _default_max_angle(self) -> float:
         return PINHOLE_MAX_ANGLE
-
-    def _check_fold(self) -> None:
-        """Refuse a camera whose distortion folds inside its image (OpenCV; see there)."""
 
     def _project_xyz(self, x: Array, y: Array, z: Array, angle: Array) -> tuple[Array, Array, Array]:
         """(pixel x, pixel y, valid for the model) of points with components x, y, z (finite, norm > 0)
@@ -205,11 +201,6 @@ class Camera:
         """(rays (n, 3), valid for the model (n,), off-axis angle (n,)) of pixels xy, flattened; with max_angle,
         (rays, valid) where valid also needs the angle within it (``_pixel_solve.solve_pixels``)."""
         return _pixel_solve.solve_pixels(self, xy, max_angle)
-
-    def _solve(self, xy: Array) -> tuple[Array, Array]:
-        """Rays (..., 3) and model validity (no max_angle) of pixels xy (..., 2) (see ``_solve_flat``)."""
-        rays, ok, _ = self._solve_flat(xy)
-        return rays.reshape(xy.shape[:-1] + (3,)), ok.reshape(xy.shape[:-1])
 
     def _solve_robust(self, u: Array, v: Array) -> tuple[Array, Array, Array, Array, Array]:
         """(ray x, y, z, valid for the model, off-axis angle) of finite pixels (u, v) by the robust path."""

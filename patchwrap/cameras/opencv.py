@@ -97,14 +97,19 @@ class OpenCV(Camera):
     def is_pinhole(self) -> bool:
         return all(getattr(self, name) == 0 for name in self._params[4:])
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._check_fold()
+
     def _check_fold(self) -> None:
+        """Refuse a camera whose distortion folds inside its image (see the class docstring)."""
         if self.max_angle <= self.fold_angle:
             return
         if self.mask is not None:
             rows, cols = np.nonzero(self.mask)
         else:
             rows, cols = _border_pixels(self.height, self.width)
-        _, ok = self._solve(np.stack((cols, rows), axis=-1).astype(np.float64))
+        _, ok, _ = self._solve_flat(np.stack((cols, rows), axis=-1).astype(np.float64))
         if not bool(ok.all()):
             raise ValueError(
                 f"OpenCV distortion (k1..k6={self._k}) folds at {math.degrees(self.fold_angle):.2f} deg off axis, inside "
