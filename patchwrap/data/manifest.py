@@ -14,8 +14,9 @@ the schema are ignored at the entry level, but a camera block holds only its mod
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import re
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Optional, Union
 
@@ -43,22 +44,41 @@ class UnsupportedCameraError(ManifestError):
     """``ManifestEntry.pinhole_K()`` of an entry whose camera is not pinhole: use ``source_camera(root)``."""
 
 
-_CLASS_NAMES = ("Pinhole", "OpenCV", "Fisheye", "Mei", "Equirectangular")
+def _is_real(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating)) \
+        and math.isfinite(value)
 
 
-def _camera_key(message: str) -> str:
-    """The camera block's key a ``camera_from_dict`` error is about (``camera.<key>``), else ``camera``."""
-    m = re.search(r"\b(?:" + "|".join(_CLASS_NAMES) + r")\.(\w+)", message)
-    if m:
-        key = m.group(1)
-        return "camera." + ("max_angle_deg" if key == "max_angle" else key)
-    m = re.search(r"\b(lon_min|lon_max|lat_min|lat_max)\b", message)  # windows: degrees in the block
-    if m:
-        return f"camera.{m.group(1)}_deg"
-    m = re.search(r"camera dict (?:key )?'(\w+)'", message)
-    if m:
-        return f"camera.{m.group(1)}"
-    return "camera"
+def _is_positive_int(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= 1
+
+
+def _range_rules(cls: type[Camera], d: dict[str, Any]) -> list[tuple[str, bool]]:
+    """(key, whether its value is in range) for the ranges a model checks once its values are numbers, in its
+    order: the focal lengths and Mei's ``xi``, or the equirectangular window; then ``max_angle_deg``."""
+    if cls.model == "equirectangular":
+        window = {f.name: f.default for f in dataclasses.fields(cls)}
+        window.update({k[: -len("_deg")]: math.radians(v) for k, v in d.items() if k.endswith("_deg")})
+        rules = [("lon_min_deg", 0 < window["lon_max"] - window["lon_min"] <= 2 * math.pi + 1e-9),
+                 ("lat_min_deg", -math.pi / 2 - 1e-9 <= window["lat_min"] < window["lat_max"] <= math.pi / 2 + 1e-9)]
+    else:
+        rules = [("fx", d["fx"] > 0), ("fy", d["fy"] > 0)] + ([("xi", d["xi"] >= 0)] if cls.model == "mei" else [])
+    if "max_angle_deg" in d:
+        rules.append(("max_angle_deg", 0 < math.radians(d["max_angle_deg"]) <= math.pi))
+    return rules
+
+
+def _key_at_fault(cls: type[Camera], d: dict[str, Any]) -> str:
+    """The key of a block (``camera.<key>``) that ``camera_from_dict`` refused, found from the values in the order
+    the model checks them: angles in degrees, parameters, the size, then the ranges; ``camera`` where no one key
+    breaks a rule (a distortion that folds inside the image)."""
+    for key in [*(k for k in d if k.endswith("_deg")), *(k for k in cls._params if k in d)]:
+        if not _is_real(d[key]):
+            return f"camera.{key}"
+    for key in ("width", "height"):
+        if not _is_positive_int(d[key]):
+            return f"camera.{key}"
+    return next((f"camera.{key}" for key, ok in _range_rules(cls, d) if not ok), "camera")
 
 
 class _CameraBlockError(ValueError):
@@ -79,7 +99,7 @@ def _build_camera(block: dict[str, Any], image_size: Optional[tuple[int, int]] =
         raise _CameraBlockError("camera", f"'model' must be one of {', '.join(SUPPORTED_CAMERA_MODELS)}, got {model!r}")
     required, optional = _dict_fields(CAMERA_MODELS[model])
     d = dict(block)
-    if model == "pinhole":  # the old schema: a pinhole block may leave the size to the image
+    if model == "pinhole":  # a pinhole block may leave its size to the image
         for key, n in (("width", 1), ("height", 0)):
             if key not in d:
                 d[key] = _PLACEHOLDER_SIZE if image_size is None else int(image_size[n])
@@ -95,7 +115,7 @@ def _build_camera(block: dict[str, Any], image_size: Optional[tuple[int, int]] =
     try:
         return camera_from_dict(d)
     except (TypeError, ValueError) as exc:
-        raise _CameraBlockError(_camera_key(str(exc)), str(exc)) from None
+        raise _CameraBlockError(_key_at_fault(CAMERA_MODELS[model], d), str(exc)) from None
 
 
 class ManifestEntry(BaseModel):
