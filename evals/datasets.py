@@ -22,7 +22,8 @@ from typing import Any, Optional, Union
 import cv2
 import numpy as np
 
-from patchwrap.cameras.intrinsics import Intrinsics, read_kitti_calibration
+from patchwrap.cameras.files import read_kitti_calibration
+from patchwrap.cameras.intrinsics import Intrinsics
 
 __all__ = ["ManifestDataset", "KITTIEigen", "NYUv2", "Cityscapes", "read_rgb", "read_depth_png", "read_kitti_calib",
            "NYU_K"]

@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from patchwrap import Intrinsics
-from patchwrap.cameras.intrinsics import read_kitti_calibration
+from patchwrap.cameras.files import read_kitti_calibration
 from patchwrap.planning.geometry import patch_intrinsics
 
 # KITTI raw 2011_09_26, P_rect_02 (the 4th column carries the stereo baseline).

@@ -72,14 +72,14 @@ def test_read_calibration_formats(tmp_path):
 
 
 def test_cli_calibration_goes_through_the_core_reader(tmp_path, monkeypatch):
-    import patchwrap.cameras.intrinsics
+    import patchwrap.cameras.files
     import patchwrap.cli.commands
 
     seen = []
 
     def spy(path, camera="02"):
         seen.append((path, camera))
-        return patchwrap.cameras.intrinsics.read_kitti_calibration(path, camera)
+        return patchwrap.cameras.files.read_kitti_calibration(path, camera)
 
     monkeypatch.setattr(patchwrap.cli.commands, "read_kitti_calibration", spy)
     calib = tmp_path / "000008.txt"

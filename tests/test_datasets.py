@@ -52,15 +52,15 @@ def test_kitti_eigen_layout(tmp_path):
 
 
 def test_kitti_reader_takes_k_from_the_core_calibration_reader(tmp_path, monkeypatch):
-    import patchwrap.cameras.intrinsics
+    import patchwrap.cameras.files
     import patchwrap.evals.datasets as datasets
 
-    assert datasets.read_kitti_calib is patchwrap.cameras.intrinsics.read_kitti_calibration  # one reader, the old name kept
+    assert datasets.read_kitti_calib is patchwrap.cameras.files.read_kitti_calibration  # one reader, the old name kept
     seen = []
 
     def spy(path, camera="02"):
         seen.append(path)
-        return patchwrap.cameras.intrinsics.read_kitti_calibration(path, camera)
+        return patchwrap.cameras.files.read_kitti_calibration(path, camera)
 
     monkeypatch.setattr(datasets, "read_kitti_calibration", spy)
     raw, gt = tmp_path / "raw", tmp_path / "depth"

@@ -1,10 +1,11 @@
-"""Camera files as patchwrap cameras: COLMAP ``cameras.txt``, OpenCV and ROS calibrations, KITTI-360 fisheye yaml.
+"""Calibration files as patchwrap cameras: COLMAP ``cameras.txt``, OpenCV and ROS calibrations, KITTI-360 fisheye
+yaml, and the pinhole K of a KITTI calibration or a JSON ``{"K": ...}``.
 
-Every reader turns its file into patchwrap's camera dict form and builds the camera with
-:func:`patchwrap.cameras.camera_from_dict`, so the checks on the parameters live in one place; this module
-checks the file's own structure and says which file, key or line is wrong. Pixel convention of the result
-(DESIGN.md): pixel centres at integer coordinates, camera frame x right, y down, z forward. A missing file
-raises FileNotFoundError, anything malformed ValueError.
+Every camera reader turns its file into patchwrap's camera dict form and builds the camera with
+:func:`patchwrap.cameras.camera_from_dict`, so the checks on the parameters live in one place; the K readers
+check theirs with :class:`patchwrap.cameras.Intrinsics`. This module checks the file's own structure and says
+which file, key or line is wrong. Pixel convention of the result: pixel centres at integer coordinates, camera
+frame x right, y down, z forward. A missing file raises FileNotFoundError, anything malformed ValueError.
 """
 
 from __future__ import annotations
@@ -21,14 +22,18 @@ import cv2
 import numpy as np
 import yaml
 
+from .intrinsics import Intrinsics
 from .models import Camera, camera_from_dict
 
 __all__ = [
     "COLMAP_MODELS",
+    "intrinsics_from_json",
+    "kitti_camera_numbers",
     "read_camera_file",
     "read_colmap_camera",
     "read_colmap_cameras",
     "read_kitti360_calibration",
+    "read_kitti_calibration",
     "read_opencv_calibration",
 ]
 
@@ -118,8 +123,8 @@ def read_kitti360_calibration(path: PathLike, *, max_angle_deg: Optional[float] 
     {gamma1, gamma2, u0, v0}; gamma1 and gamma2 are fx and fy, (u0, v0) the principal point, taken as
     written (cv2.omnidir's convention: pixel centres at integer coordinates). ``max_angle_deg`` is the
     half-angle of the image circle; None keeps the limit of the calibration itself (the MEI fold at
-    arccos(-1/xi), 116.9 deg for image_02), although the real image_02 lens sees nothing beyond 100 deg
-    (DESIGN.md, "Any camera"): pass 100 for KITTI-360's own frames.
+    arccos(-1/xi), 116.9 deg for image_02), although the real image_02 lens sees nothing beyond 100 deg:
+    pass 100 for KITTI-360's own frames.
     """
     p = _existing_file(path, "KITTI-360 calibration")
     return _camera_from_kitti360(_load_mapping(p, _read_text(p)), p, max_angle_deg)
@@ -149,6 +154,61 @@ def read_camera_file(path: PathLike, *, camera_id: Optional[int] = None) -> Came
         return _camera_from_patchwrap_dict(data, p)
     keys = ", ".join(repr(str(k)) for k in data) or "none"
     raise ValueError(f"{p} is not a camera file this reader knows (keys: {keys}); accepted: {_ACCEPTED_FORMS}")
+
+
+def read_kitti_calibration(path: PathLike, camera: Union[str, int] = "02") -> np.ndarray:
+    """K (3, 3) float64 of one camera from a KITTI calibration file.
+
+    Reads KITTI raw's ``calib_cam_to_cam.txt`` (the ``P_rect_02:`` line for ``camera="02"``) and the
+    object benchmark's per-frame calibration (``P2:``); ``camera`` is "02", "2" or 2. The left 3x3
+    block of the rectified projection is K (the fourth column holds the stereo baseline). A missing
+    file raises FileNotFoundError; a file without the camera's line, or a malformed one, ValueError.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"KITTI calibration not found: {p}")
+    try:
+        index = int(camera)
+    except (TypeError, ValueError):
+        raise ValueError(f"camera must be a KITTI camera number such as '02' or 2, got {camera!r}") from None
+    keys = (f"P_rect_{index:02d}", f"P{index}")
+    for line in p.read_text().splitlines():
+        key, _, rest = line.partition(":")
+        if key.strip() in keys:
+            try:
+                P = np.array(rest.split(), dtype=np.float64).reshape(3, 4)
+            except ValueError:
+                raise ValueError(f"{p}: {key.strip()} must hold 12 numbers (a 3x4 projection), got {rest.strip()!r}") from None
+            try:
+                return Intrinsics.from_projection(P).numpy()
+            except ValueError as exc:
+                raise ValueError(f"{p}: {key.strip()}: {exc}") from None
+    raise ValueError(f"{p} has no {keys[0]} or {keys[1]} line")
+
+
+def kitti_camera_numbers(path: PathLike) -> list[str]:
+    """The camera numbers ("00", "02", ...) of the projection lines of a KITTI calibration (``P_rect_NN:`` or
+    ``PN:``), sorted and without repeats: what :func:`read_kitti_calibration` can read from the file."""
+    found = []
+    for line in Path(path).read_text(errors="replace").splitlines():
+        key = line.partition(":")[0].strip()
+        m = re.fullmatch(r"P_rect_(\d+)|P(\d+)", key)
+        if m:
+            found.append(f"{int(m.group(1) or m.group(2)):02d}")
+    return sorted(set(found))
+
+
+def intrinsics_from_json(data: Any, source: PathLike) -> list[np.ndarray]:
+    """Every K (3, 3) float64 of the content of a JSON calibration, in order.
+
+    ``{"K": 3x3}`` or a bare 3x3 matrix holds one K; a non-empty list of ``{"K": 3x3}`` objects one per
+    object. A K that is missing or not a pinhole matrix raises ValueError naming ``source`` (the file).
+    """
+    entries = data if isinstance(data, list) and data and all(isinstance(d, dict) for d in data) else [data]
+    try:
+        return [Intrinsics.from_matrix(np.asarray(d["K"] if isinstance(d, dict) else d)).numpy() for d in entries]
+    except (ValueError, TypeError, KeyError, IndexError) as exc:
+        raise ValueError(f"{source} is not JSON with a 3x3 'K' ({type(exc).__name__}: {exc})") from None
 
 
 def _existing_file(path: PathLike, what: str) -> Path:

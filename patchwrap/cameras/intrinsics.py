@@ -7,15 +7,13 @@ x in [-0.5, W - 0.5]. Camera frame x right, y down, z forward. No skew.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["Intrinsics", "read_kitti_calibration"]
+__all__ = ["Intrinsics"]
 
 
 @dataclass(frozen=True)
@@ -103,36 +101,6 @@ class Intrinsics:
         if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 1:
             raise ValueError(f"width must be a positive integer, got {width!r}")
         return Intrinsics(self.fx, self.fy, width - 1 - self.cx, self.cy)
-
-
-def read_kitti_calibration(path: Union[str, os.PathLike], camera: Union[str, int] = "02") -> np.ndarray:
-    """K (3, 3) float64 of one camera from a KITTI calibration file.
-
-    Reads KITTI raw's ``calib_cam_to_cam.txt`` (the ``P_rect_02:`` line for ``camera="02"``) and the
-    object benchmark's per-frame calibration (``P2:``); ``camera`` is "02", "2" or 2. The left 3x3
-    block of the rectified projection is K (the fourth column holds the stereo baseline). A missing
-    file raises FileNotFoundError; a file without the camera's line, or a malformed one, ValueError.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"KITTI calibration not found: {p}")
-    try:
-        index = int(camera)
-    except (TypeError, ValueError):
-        raise ValueError(f"camera must be a KITTI camera number such as '02' or 2, got {camera!r}") from None
-    keys = (f"P_rect_{index:02d}", f"P{index}")
-    for line in p.read_text().splitlines():
-        key, _, rest = line.partition(":")
-        if key.strip() in keys:
-            try:
-                P = np.array(rest.split(), dtype=np.float64).reshape(3, 4)
-            except ValueError:
-                raise ValueError(f"{p}: {key.strip()} must hold 12 numbers (a 3x4 projection), got {rest.strip()!r}") from None
-            try:
-                return Intrinsics.from_projection(P).numpy()
-            except ValueError as exc:
-                raise ValueError(f"{p}: {key.strip()}: {exc}") from None
-    raise ValueError(f"{p} has no {keys[0]} or {keys[1]} line")
 
 
 def _as_float64(value: Any, name: str) -> np.ndarray:

@@ -48,7 +48,8 @@ if TYPE_CHECKING:  # bound at run time by _load_heavy
     import torch
 
     from ..cameras import Camera, Pinhole
-    from ..cameras.intrinsics import Intrinsics, read_kitti_calibration
+    from ..cameras.files import read_kitti_calibration
+    from ..cameras.intrinsics import Intrinsics
     from ..data.io import write_depth_png, write_image, write_json, write_npy
     from ..data.manifest import ManifestEntry
     from ..model.constraints import InputConstraints
@@ -82,8 +83,8 @@ def _load_heavy() -> None:
 
     from ..cameras import Camera as _Camera
     from ..cameras import Pinhole as _Pinhole
+    from ..cameras.files import read_kitti_calibration as _read_kitti_calibration
     from ..cameras.intrinsics import Intrinsics as _Intrinsics
-    from ..cameras.intrinsics import read_kitti_calibration as _read_kitti_calibration
     from ..data.io import write_depth_png as _write_depth_png
     from ..data.io import write_image as _write_image
     from ..data.io import write_json as _write_json
@@ -324,7 +325,7 @@ def _entry_K(entry: ManifestEntry, where: str) -> np.ndarray:
 
 def read_calibration(path: Path, camera: str = "02") -> np.ndarray:
     """One K from a ``--calib`` file: KITTI ``calib_cam_to_cam.txt`` (``P_rect_<camera>``) or KITTI object
-    calibration (``P<camera>:``) through ``patchwrap.cameras.intrinsics.read_kitti_calibration``, or JSON with ``"K"`` (a dict,
+    calibration (``P<camera>:``) through ``patchwrap.cameras.files.read_kitti_calibration``, or JSON with ``"K"`` (a dict,
     or a manifest whose entries all share one K). A file holding several cameras without the one asked for, a
     manifest with different K, or any other problem with the file raises ``UsageError``."""
     _load_heavy()
