@@ -11,7 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from patchwrap.cli.commands import MissingInputError, UsageError, load_factory, main, read_calibration
+from patchwrap.cli import main
+from patchwrap.cli.camera_options import read_calibration
+from patchwrap.cli.common import MissingInputError, UsageError
+from patchwrap.cli.factory import load_factory
 
 ORACLE = "patchwrap.synthetic:distance_oracle"
 
@@ -73,7 +76,7 @@ def test_read_calibration_formats(tmp_path):
 
 def test_cli_calibration_goes_through_the_core_reader(tmp_path, monkeypatch):
     import patchwrap.cameras.files
-    import patchwrap.cli.commands
+    import patchwrap.cli.camera_options
 
     seen = []
 
@@ -81,7 +84,7 @@ def test_cli_calibration_goes_through_the_core_reader(tmp_path, monkeypatch):
         seen.append((path, camera))
         return patchwrap.cameras.files.read_kitti_calibration(path, camera)
 
-    monkeypatch.setattr(patchwrap.cli.commands, "read_kitti_calibration", spy)
+    monkeypatch.setattr(patchwrap.cli.camera_options, "read_kitti_calibration", spy)
     calib = tmp_path / "000008.txt"
     calib.write_text("P2: 721.5377 0 609.5593 44.85 0 721.5377 172.854 0.2 0 0 1 0.003\n")
     assert read_calibration(calib)[1, 2] == pytest.approx(172.854)
@@ -410,7 +413,8 @@ def test_help_shows_every_default_and_no_markup(capsys):
 
 
 def test_the_help_defaults_are_the_core_defaults():
-    from patchwrap.cli.commands import FOV_PADDING, UNDISTORT_FOV_DEG, build_parser
+    from patchwrap.cli.common import FOV_PADDING, UNDISTORT_FOV_DEG
+    from patchwrap.cli.parser import build_parser
     from patchwrap.planning.fov import DEFAULT_FOV_PADDING, DEFAULT_UNDISTORT_FOV
     from patchwrap.planning.geometry import DEFAULT_DOWN
 
@@ -423,7 +427,7 @@ def test_help_imports_neither_torch_nor_numpy_from_the_cli():
     # the package's own __init__ imports torch (not this module's doing): a bare package shows what cli costs
     code = ("import sys, types, contextlib, io\n"
             "pkg = types.ModuleType('patchwrap'); pkg.__path__ = [sys.argv[1]]; sys.modules['patchwrap'] = pkg\n"
-            "from patchwrap.cli.commands import main\n"
+            "from patchwrap.cli import main\n"
             "with contextlib.redirect_stdout(io.StringIO()):\n"
             "    assert main(['--help']) == 0 and main(['predict', '--help']) == 0\n"
             "print(sorted(m for m in ('torch', 'numpy', 'cv2', 'pydantic') if m in sys.modules))\n")

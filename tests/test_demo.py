@@ -38,7 +38,7 @@ def test_bundled_model_beats_a_constant_depth_on_unseen_frames():
 
 
 def test_patchwrap_demo_runs_end_to_end(tmp_path, capsys):
-    from patchwrap.cli.commands import main
+    from patchwrap.cli import main
 
     assert main(["demo", "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out

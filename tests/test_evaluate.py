@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from patchwrap import PatchWrapper
-from patchwrap.cli.commands import main
+from patchwrap.cli import main
 from patchwrap.evals.datasets import ManifestDataset
 from patchwrap.evals.evaluate import RunMismatchError, evaluate
 from patchwrap.synthetic import DistanceOracle, demo_camera, render_scene

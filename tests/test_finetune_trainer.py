@@ -306,7 +306,7 @@ def test_run_time_config_errors(tmp_path):
 
 
 def test_cli_reports_config_errors(tmp_path):
-    from patchwrap.cli.commands import main
+    from patchwrap.cli import main
 
     cfg = config(tmp_path / "x")
     cfg["optimizer"]["betas"] = "fast"
