@@ -18,11 +18,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from patchwrap.model.adapter import DepthAdapter, TrainOutput
 from patchwrap.model.constraints import InputConstraints
-from patchwrap.model.registry import register_adapter
 
 from ._common import IMAGENET_MEAN, IMAGENET_STD, check_focal, depth_map, normalised
-from .base import DepthAdapter, TrainOutput
 
 __all__ = ["BaselineDepthNet", "BaselineAdapter", "ENCODERS"]
 
@@ -95,7 +94,6 @@ class BaselineDepthNet(nn.Module):
         return log_depth.exp()
 
 
-@register_adapter("baseline")
 class BaselineAdapter(DepthAdapter):
     """The seed paper's baseline network (``BaselineDepthNet``) in the core contract.
 
@@ -104,7 +102,6 @@ class BaselineAdapter(DepthAdapter):
     value the ImageNet mean (0 after normalisation).
     """
 
-    name = "baseline"
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("encoder.",)
     checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model", "state_dict")
     stride: ClassVar[int] = 32

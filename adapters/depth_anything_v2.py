@@ -35,11 +35,10 @@ from typing import Any, ClassVar, Literal, Optional
 
 import torch
 
+from patchwrap.model.adapter import DepthAdapter, TrainOutput
 from patchwrap.model.constraints import InputConstraints
-from patchwrap.model.registry import register_adapter
 
 from ._common import IMAGENET_MEAN, IMAGENET_STD, check_focal, depth_map, normalised
-from .base import DepthAdapter, TrainOutput
 
 __all__ = ["DepthAnythingV2Adapter", "DEPTH_ANYTHING_V2_DOMAINS"]
 
@@ -57,7 +56,6 @@ def _uses_xformers(model: Any) -> bool:
     return False
 
 
-@register_adapter("depth_anything_v2")
 class DepthAnythingV2Adapter(DepthAdapter):
     """Depth Anything V2's metric ``DepthAnythingV2`` (or any model with its API) in the core contract.
 
@@ -67,7 +65,6 @@ class DepthAnythingV2Adapter(DepthAdapter):
     Output (b, h, w) metric z-depth; sides multiples of 14; pad value the ImageNet mean.
     """
 
-    name = "depth_anything_v2"
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("pretrained.",)
     checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
     checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)

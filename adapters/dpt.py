@@ -32,11 +32,10 @@ from typing import Any, ClassVar, Literal, Optional
 
 import torch
 
+from patchwrap.model.adapter import DepthAdapter, TrainOutput
 from patchwrap.model.constraints import InputConstraints
-from patchwrap.model.registry import register_adapter
 
 from ._common import check_focal, depth_map, normalised
-from .base import DepthAdapter, TrainOutput
 
 __all__ = ["DPTAdapter", "DPT_DOMAINS"]
 
@@ -49,7 +48,6 @@ DPT_MEAN = (0.5, 0.5, 0.5)
 DPT_STD = (0.5, 0.5, 0.5)
 
 
-@register_adapter("dpt")
 class DPTAdapter(DepthAdapter):
     """DPT's ``DPTDepthModel`` (or any model with its API) in the core contract.
 
@@ -64,7 +62,6 @@ class DPTAdapter(DepthAdapter):
     upstream's process-global activations dict.
     """
 
-    name = "dpt"
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("pretrained.",)
     checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
     checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)

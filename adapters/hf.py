@@ -59,13 +59,11 @@ from typing import Any, Literal, Optional, Union
 
 import torch
 
-from patchwrap.model.adapter import model_device, model_dtype
+from patchwrap.model.adapter import DepthAdapter, TrainOutput, model_device, model_dtype
 from patchwrap.model.checkpoint import looks_like_hub_name
 from patchwrap.model.constraints import InputConstraints
-from patchwrap.model.registry import register_adapter
 
 from ._common import IMAGENET_MEAN, IMAGENET_STD
-from .base import DepthAdapter, TrainOutput
 
 __all__ = ["HFDepthAdapter", "SUPPORTED_MODEL_TYPES", "DPT_KITTI_SCALE", "DPT_KITTI_SHIFT"]
 
@@ -122,7 +120,6 @@ def _reassemble_stride(patch: int, factors: Any) -> int:
     return patch * max(1, round(1 / low)) if low < 1 else patch
 
 
-@register_adapter("hf")
 class HFDepthAdapter(DepthAdapter):
     """A transformers ``*ForDepthEstimation`` model in the core contract (see the module docstring).
 
@@ -132,8 +129,6 @@ class HFDepthAdapter(DepthAdapter):
     [0, 1] units, default the model type's processor convention. ``use_predicted_fov``: Depth Pro
     only, take the focal from its field-of-view head instead of the patch K.
     """
-
-    name = "hf"
 
     def __init__(
         self,

@@ -48,11 +48,8 @@ from typing import Any, Literal, Optional
 
 import torch
 
-from patchwrap.model.adapter import model_device
+from patchwrap.model.adapter import DepthAdapter, TrainOutput, model_device
 from patchwrap.model.constraints import InputConstraints
-from patchwrap.model.registry import register_adapter
-
-from .base import DepthAdapter, TrainOutput
 
 __all__ = ["Metric3DAdapter", "MEAN", "STD", "TRAINING_SIZE", "STRIDE", "CANONICAL_FOCAL"]
 
@@ -129,7 +126,6 @@ def _as_output_dict(out: Any) -> Mapping[str, Any]:
                     f"'prediction', got {type(out).__name__}")
 
 
-@register_adapter("metric3d")
 class Metric3DAdapter(DepthAdapter):
     """Metric3D v2 (ViT) and v1 (ConvNeXt): canonical focal 1000, stride 28 / 32, mean-colour padding.
 
@@ -146,7 +142,6 @@ class Metric3DAdapter(DepthAdapter):
     it is never in a checkpoint. Encoder parameters: ``depth_model.encoder.*``.
     """
 
-    name = "metric3d"
     encoder_prefixes = ("depth_model.encoder.",)
     checkpoint_wrappers = ("model_state_dict", "state_dict", "model")
     checkpoint_strip = ("module.",)

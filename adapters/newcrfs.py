@@ -29,11 +29,10 @@ from typing import Any, ClassVar, Literal, Optional
 
 import torch
 
+from patchwrap.model.adapter import DepthAdapter, TrainOutput
 from patchwrap.model.constraints import InputConstraints
-from patchwrap.model.registry import register_adapter
 
 from ._common import IMAGENET_MEAN, IMAGENET_STD, check_focal, depth_map, normalised
-from .base import DepthAdapter, TrainOutput
 
 __all__ = ["NeWCRFsAdapter", "NEWCRFS_DOMAINS"]
 
@@ -41,7 +40,6 @@ __all__ = ["NeWCRFsAdapter", "NEWCRFS_DOMAINS"]
 NEWCRFS_DOMAINS: dict[str, tuple[float, float]] = {"kitti": (715.0, 80.0), "nyu": (518.8579, 10.0)}
 
 
-@register_adapter("newcrfs")
 class NeWCRFsAdapter(DepthAdapter):
     """NeWCRFs' ``NewCRFDepth`` (or any model with its API) in the core contract.
 
@@ -55,7 +53,6 @@ class NeWCRFsAdapter(DepthAdapter):
     which the normalisation maps to 0).
     """
 
-    name = "newcrfs"
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("backbone.",)
     checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
     checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)

@@ -67,12 +67,10 @@ from typing import Any, Literal, Optional
 
 import torch
 
-from patchwrap.model.adapter import model_device
+from patchwrap.model.adapter import DepthAdapter, TrainOutput, model_device
 from patchwrap.model.constraints import InputConstraints
-from patchwrap.model.registry import register_adapter
 
 from ._common import IMAGENET_MEAN, IMAGENET_STD  # UniDepth's normalisation (unidepth.utils.constants)
-from .base import DepthAdapter, TrainOutput
 
 __all__ = ["UniDepthAdapter", "IMAGENET_MEAN", "IMAGENET_STD", "V1_CANVAS"]
 
@@ -91,7 +89,6 @@ def _import_pinhole() -> Optional[Callable[..., Any]]:
     return Pinhole
 
 
-@register_adapter("unidepth")
 class UniDepthAdapter(DepthAdapter):
     """A UniDepth V2 or V1 model object in the core contract.
 
@@ -103,7 +100,6 @@ class UniDepthAdapter(DepthAdapter):
     camera, the sizes ``infer`` would mangle) raises with a message.
     """
 
-    name = "unidepth"
     encoder_prefixes = ("pixel_encoder.",)
     checkpoint_wrappers = ("model",)
     checkpoint_strip = ("module.",)

@@ -56,7 +56,7 @@ def test_crop_warns_when_the_model_needs_another_focal():
 
 
 def test_a_bare_callable_runs_through_the_callable_adapter():
-    from patchwrap.adapters import CallableAdapter
+    from patchwrap.model.adapter import CallableAdapter
 
     net = TinyNet()
     wrapper = PatchWrapper(net, patch_size=(96, 160))

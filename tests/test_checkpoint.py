@@ -8,8 +8,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from patchwrap.adapters import CallableAdapter
-from patchwrap.adapters.checkpoint import load_into, read_state_dict
+from patchwrap.model.adapter import CallableAdapter
+from patchwrap.model.checkpoint import load_into, read_state_dict
 
 
 def net() -> torch.nn.Module:

@@ -40,7 +40,7 @@ def make_plugin_distribution(root, modules: dict[str, str], entry_points: dict[s
 
 TOY = """
     import torch
-    from patchwrap.adapters.base import DepthAdapter, TrainOutput
+    from patchwrap.model.adapter import DepthAdapter, TrainOutput
     from patchwrap.model.constraints import InputConstraints
 
     class ToyAdapter(DepthAdapter):
@@ -62,7 +62,7 @@ TOY = """
 def test_builtin_adapters_are_found_through_entry_points(clean_registry):
     names = list_adapters()
     assert "callable" in names
-    from patchwrap.adapters.callable import CallableAdapter
+    from patchwrap.model.adapter import CallableAdapter
 
     assert get_adapter("callable") is CallableAdapter
     assert names.count("callable") == 1

@@ -18,7 +18,7 @@ import torch
 
 from .checkpoint import CheckpointReport, load_into
 from .constraints import InputConstraints
-from .registry import register_adapter
+from .registry import builtin_name
 
 __all__ = ["DepthAdapter", "TrainOutput", "CallableAdapter", "as_patch_model", "model_device", "model_dtype", "PatchModel"]
 
@@ -82,13 +82,20 @@ class DepthAdapter(torch.nn.Module):
     is set) or a dict with ``depth`` and ``confidence``. ``constraints`` is read every time a layout
     is planned, so an adapter may derive it from its model's state (a training focal in a buffer).
     Subclasses set ``encoder_prefixes`` (parameter-name prefixes of the encoder, for learning-rate
-    groups) and the checkpoint layout (``checkpoint_wrappers``, ``checkpoint_strip``).
+    groups) and the checkpoint layout (``checkpoint_wrappers``, ``checkpoint_strip``). ``name`` is the
+    registry's: patchwrap's own adapters take it from ``BUILTIN_ADAPTERS`` when their class is created.
     """
 
     name: ClassVar[str] = ""
     encoder_prefixes: ClassVar[tuple[str, ...]] = ()
     checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model_state_dict", "state_dict", "model")
     checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        name = builtin_name(cls)
+        if name is not None:
+            cls.name = name
 
     def __init__(self, model: Any, constraints: Optional[InputConstraints] = None) -> None:
         super().__init__()
@@ -141,7 +148,6 @@ class DepthAdapter(torch.nn.Module):
         return f"constraints={self.constraints!r}"
 
 
-@register_adapter("callable")
 class CallableAdapter(DepthAdapter):
     """A user's ``f(images, K) -> depth`` (or ``f(images)``) with user-given ``constraints``.
 
@@ -150,8 +156,6 @@ class CallableAdapter(DepthAdapter):
     metric unless ``constraints.canonical_focal`` says it is canonical. This is what
     ``PatchWrapper(model)`` does for a bare callable.
     """
-
-    name = "callable"
 
     def __init__(self, model: Any, constraints: Optional[InputConstraints] = None) -> None:
         super().__init__(model, constraints)

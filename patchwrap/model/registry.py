@@ -3,7 +3,8 @@
 Adapters also arrive through the ``importlib.metadata`` entry-point group ``patchwrap.adapters``
 (name = adapter name, value = ``module:Class``), loaded lazily the first time the registry is
 read. patchwrap's own adapters are known to this module (``BUILTIN_ADAPTERS``), so they resolve from
-a source checkout without install metadata; each is imported only when it is asked for. A plugin
+a source checkout without install metadata; each is imported only when it is asked for, and takes its
+``name`` from that table (``builtin_name``), the one place it is written. A plugin
 that fails to import is reported under its entry-point name (``plugin_errors()`` and a warning) and
 never hides the others. Every read and write holds one lock: threads may plan and predict at once.
 """
@@ -15,15 +16,15 @@ import threading
 import warnings
 from collections.abc import Callable
 from importlib.metadata import entry_points
-from typing import Any, TypeVar
+from typing import Any, Optional, TypeVar
 
-__all__ = ["ENTRY_POINT_GROUP", "BUILTIN_ADAPTERS", "register_adapter", "get_adapter", "list_adapters", "plugin_errors",
-           "reload_plugins",
-           "import_object"]
+__all__ = ["ENTRY_POINT_GROUP", "BUILTIN_ADAPTERS", "builtin_name", "register_adapter", "get_adapter", "list_adapters",
+           "plugin_errors", "reload_plugins", "import_object"]
 
 ENTRY_POINT_GROUP = "patchwrap.adapters"
 
 #: patchwrap's own adapters: name -> ``module:Class``, imported on first use (no entry point needed).
+#: Each class takes its ``name`` from here (``builtin_name``).
 BUILTIN_ADAPTERS = {
     "callable": "patchwrap.model.adapter:CallableAdapter",
     "metric3d": "patchwrap.adapters.metric3d:Metric3DAdapter",
@@ -35,6 +36,8 @@ BUILTIN_ADAPTERS = {
     "baseline": "patchwrap.adapters.baseline:BaselineAdapter",
 }
 
+_BUILTIN_NAMES = {spec: name for name, spec in BUILTIN_ADAPTERS.items()}
+
 T = TypeVar("T")
 
 _registry: dict[str, Any] = {}
@@ -42,6 +45,11 @@ _entry_points: dict[str, Any] = {}
 _errors: dict[str, str] = {}
 _scanned = False
 _lock = threading.RLock()
+
+
+def builtin_name(cls: type) -> Optional[str]:
+    """The name ``BUILTIN_ADAPTERS`` gives the class ``cls``; None for every other class."""
+    return _BUILTIN_NAMES.get(f"{cls.__module__}:{cls.__qualname__}")
 
 
 def register_adapter(name: str) -> Callable[[T], T]:
