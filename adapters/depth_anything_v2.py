@@ -38,7 +38,7 @@ import torch
 from patchwrap.model.adapter import DepthAdapter, TrainOutput
 from patchwrap.model.constraints import InputConstraints
 
-from ._common import IMAGENET_MEAN, IMAGENET_STD, check_focal, depth_map, normalised
+from ._common import DomainPresets, depth_map, normalised
 
 __all__ = ["DepthAnythingV2Adapter", "DEPTH_ANYTHING_V2_DOMAINS"]
 
@@ -56,7 +56,7 @@ def _uses_xformers(model: Any) -> bool:
     return False
 
 
-class DepthAnythingV2Adapter(DepthAdapter):
+class DepthAnythingV2Adapter(DomainPresets, DepthAdapter):
     """Depth Anything V2's metric ``DepthAnythingV2`` (or any model with its API) in the core contract.
 
     ``domain``: ``"outdoor"`` (Virtual KITTI 2: render focal 1001.5 px, max_depth 80) or ``"indoor"``
@@ -65,9 +65,8 @@ class DepthAnythingV2Adapter(DepthAdapter):
     Output (b, h, w) metric z-depth; sides multiples of 14; pad value the ImageNet mean.
     """
 
+    domains = DEPTH_ANYTHING_V2_DOMAINS
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("pretrained.",)
-    checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
-    checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)
     #: Pixels per planned patch, near what the model was trained at: short side 518 (train crops 518x518),
     #: at aspect up to 2: 518x1036.
     pixel_budget: ClassVar[int] = 518 * 1036
@@ -75,26 +74,17 @@ class DepthAnythingV2Adapter(DepthAdapter):
 
     def __init__(self, model: Any, constraints: Optional[InputConstraints] = None, *,
                  domain: Literal["outdoor", "indoor"] = "outdoor", focal: Optional[float] = None) -> None:
-        super().__init__(model, constraints)
-        if domain not in DEPTH_ANYTHING_V2_DOMAINS:
-            raise ValueError(f"depth_anything_v2: domain must be one of {', '.join(DEPTH_ANYTHING_V2_DOMAINS)}, "
-                             f"got {domain!r}")
-        preset_focal, preset_max = DEPTH_ANYTHING_V2_DOMAINS[domain]
-        self.domain = domain
-        self.render_focal = check_focal(focal) or preset_focal
+        super().__init__(model, constraints, domain=domain, focal=focal)
+        preset_focal, preset_max = self.domains[domain]
         self.max_depth = float(getattr(model, "max_depth", preset_max))
-        other = [d for d, (_, m) in DEPTH_ANYTHING_V2_DOMAINS.items() if d != domain and m == self.max_depth]
+        other = self.other_domain(lambda preset: preset[1] == self.max_depth)
         if focal is None and other:
-            warnings.warn(f"depth_anything_v2: the model's max_depth {self.max_depth:g} is the {other[0]} models', but "
-                          f"domain={domain!r} renders at {preset_focal} px; pass domain={other[0]!r} if it is an "
-                          f"{other[0]} model", UserWarning, stacklevel=2)
-
-    def default_constraints(self) -> InputConstraints:
-        return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=IMAGENET_MEAN,
-                                camera_input=False, pixel_budget=self.pixel_budget)
+            warnings.warn(f"depth_anything_v2: the model's max_depth {self.max_depth:g} is the {other} models', but "
+                          f"domain={domain!r} renders at {preset_focal} px; pass domain={other!r} if it is an "
+                          f"{other} model", UserWarning, stacklevel=2)
 
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
-        x = normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.stride, self.name)  # asserted upstream
+        x = normalised(images, self.model, self.mean, self.std, self.stride, self.name)  # asserted upstream
         try:
             out = self.model(x)
         except Exception as exc:
@@ -106,4 +96,4 @@ class DepthAnythingV2Adapter(DepthAdapter):
         return TrainOutput(depth_map(out, x, self.name, "(b, h, w)").to(images.device))
 
     def extra_repr(self) -> str:
-        return f"domain={self.domain!r}, render_focal={self.render_focal}, max_depth={self.max_depth:g}"
+        return f"{super().extra_repr()}, max_depth={self.max_depth:g}"

@@ -35,7 +35,7 @@ import torch
 from patchwrap.model.adapter import DepthAdapter, TrainOutput
 from patchwrap.model.constraints import InputConstraints
 
-from ._common import check_focal, depth_map, normalised
+from ._common import DomainPresets, depth_map, normalised
 
 __all__ = ["DPTAdapter", "DPT_DOMAINS"]
 
@@ -48,7 +48,7 @@ DPT_MEAN = (0.5, 0.5, 0.5)
 DPT_STD = (0.5, 0.5, 0.5)
 
 
-class DPTAdapter(DepthAdapter):
+class DPTAdapter(DomainPresets, DepthAdapter):
     """DPT's ``DPTDepthModel`` (or any model with its API) in the core contract.
 
     ``domain``: ``"kitti"`` (render focal 721.5 px, scale 0.00006016, shift 0.00579) or ``"nyu"``
@@ -62,9 +62,10 @@ class DPTAdapter(DepthAdapter):
     upstream's process-global activations dict.
     """
 
+    domains = DPT_DOMAINS
+    mean = DPT_MEAN
+    std = DPT_STD
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("pretrained.",)
-    checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
-    checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)
     #: Pixels per planned patch, near what the model was trained at: the KITTI model's 352x1216.
     pixel_budget: ClassVar[int] = 352 * 1216
     stride: ClassVar[int] = 32
@@ -75,14 +76,10 @@ class DPTAdapter(DepthAdapter):
                  domain: Literal["kitti", "nyu"] = "kitti", focal: Optional[float] = None,
                  output: Literal["depth", "inverse_depth"] = "depth",
                  scale: Optional[float] = None, shift: Optional[float] = None) -> None:
-        super().__init__(model, constraints)
-        if domain not in DPT_DOMAINS:
-            raise ValueError(f"dpt: domain must be one of {', '.join(DPT_DOMAINS)}, got {domain!r}")
+        super().__init__(model, constraints, domain=domain, focal=focal)
         if output not in ("depth", "inverse_depth"):
             raise ValueError(f"dpt: output must be 'depth' or 'inverse_depth', got {output!r}")
-        preset_focal, preset_scale, preset_shift = DPT_DOMAINS[domain]
-        self.domain = domain
-        self.render_focal = check_focal(focal) or preset_focal
+        preset_focal, preset_scale, preset_shift = self.domains[domain]
         self.output = output
         self.scale = float(preset_scale if scale is None else scale)
         self.shift = float(preset_shift if shift is None else shift)
@@ -97,18 +94,14 @@ class DPTAdapter(DepthAdapter):
             raise ValueError("dpt: the model was built with invert=True and returns metres already: use output='depth'")
         if invert is True and focal is None:
             built = (float(getattr(model, "scale", self.scale)), float(getattr(model, "shift", self.shift)))
-            for other, (_, sc, sh) in DPT_DOMAINS.items():
-                if other != domain and built == (sc, sh):
-                    warnings.warn(f"dpt: the model's scale/shift {built} are the {other} model's, but domain={domain!r} "
-                                  f"renders at {preset_focal} px; pass domain={other!r} if it is the {other} model",
-                                  UserWarning, stacklevel=2)
-
-    def default_constraints(self) -> InputConstraints:
-        return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=DPT_MEAN, camera_input=False,
-                                pixel_budget=self.pixel_budget)
+            other = self.other_domain(lambda preset: preset[1:] == built)
+            if other:
+                warnings.warn(f"dpt: the model's scale/shift {built} are the {other} model's, but domain={domain!r} "
+                              f"renders at {preset_focal} px; pass domain={other!r} if it is the {other} model",
+                              UserWarning, stacklevel=2)
 
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
-        x = normalised(images, self.model, DPT_MEAN, DPT_STD, self.constraints.stride, self.name)
+        x = normalised(images, self.model, self.mean, self.std, self.constraints.stride, self.name)
         with self._forward_lock:
             out = self.model(x)
         out = depth_map(out, x, self.name, "(b, h, w)")
@@ -117,4 +110,4 @@ class DPTAdapter(DepthAdapter):
         return TrainOutput(out.to(images.device))
 
     def extra_repr(self) -> str:
-        return f"domain={self.domain!r}, render_focal={self.render_focal}, output={self.output!r}"
+        return f"{super().extra_repr()}, output={self.output!r}"

@@ -32,7 +32,7 @@ import torch
 from patchwrap.model.adapter import DepthAdapter, TrainOutput
 from patchwrap.model.constraints import InputConstraints
 
-from ._common import IMAGENET_MEAN, IMAGENET_STD, check_focal, depth_map, normalised
+from ._common import DomainPresets, depth_map, normalised
 
 __all__ = ["NeWCRFsAdapter", "NEWCRFS_DOMAINS"]
 
@@ -40,7 +40,7 @@ __all__ = ["NeWCRFsAdapter", "NEWCRFS_DOMAINS"]
 NEWCRFS_DOMAINS: dict[str, tuple[float, float]] = {"kitti": (715.0, 80.0), "nyu": (518.8579, 10.0)}
 
 
-class NeWCRFsAdapter(DepthAdapter):
+class NeWCRFsAdapter(DomainPresets, DepthAdapter):
     """NeWCRFs' ``NewCRFDepth`` (or any model with its API) in the core contract.
 
     ``domain`` picks the released model's training camera: ``"kitti"`` (render focal 715 px,
@@ -53,36 +53,27 @@ class NeWCRFsAdapter(DepthAdapter):
     which the normalisation maps to 0).
     """
 
+    domains = NEWCRFS_DOMAINS
     encoder_prefixes: ClassVar[tuple[str, ...]] = ("backbone.",)
-    checkpoint_wrappers: ClassVar[tuple[str, ...]] = ("model",)
-    checkpoint_strip: ClassVar[tuple[str, ...]] = ("module.",)
     #: Pixels per planned patch, near what the model was trained at: KITTI's KB crop 352x1216 (train crops 352x1120).
     pixel_budget: ClassVar[int] = 352 * 1216
     stride: ClassVar[int] = 32
 
     def __init__(self, model: Any, constraints: Optional[InputConstraints] = None, *,
                  domain: Literal["kitti", "nyu"] = "kitti", focal: Optional[float] = None) -> None:
-        super().__init__(model, constraints)
-        if domain not in NEWCRFS_DOMAINS:
-            raise ValueError(f"newcrfs: domain must be one of {', '.join(NEWCRFS_DOMAINS)}, got {domain!r}")
-        preset_focal, preset_max = NEWCRFS_DOMAINS[domain]
-        self.domain = domain
-        self.render_focal = check_focal(focal) or preset_focal
+        super().__init__(model, constraints, domain=domain, focal=focal)
+        preset_focal, preset_max = self.domains[domain]
         self.max_depth = float(getattr(model, "max_depth", preset_max))
-        other = [d for d, (_, m) in NEWCRFS_DOMAINS.items() if d != domain and m == self.max_depth]
+        other = self.other_domain(lambda preset: preset[1] == self.max_depth)
         if focal is None and other:
-            warnings.warn(f"newcrfs: the model's max_depth {self.max_depth:g} is the {other[0]} model's, but domain="
-                          f"{domain!r} renders at {preset_focal} px; pass domain={other[0]!r} if it is the {other[0]} "
+            warnings.warn(f"newcrfs: the model's max_depth {self.max_depth:g} is the {other} model's, but domain="
+                          f"{domain!r} renders at {preset_focal} px; pass domain={other!r} if it is the {other} "
                           "model", UserWarning, stacklevel=2)
 
-    def default_constraints(self) -> InputConstraints:
-        return InputConstraints(stride=self.stride, render_focal=self.render_focal, pad_value=IMAGENET_MEAN,
-                                camera_input=False, pixel_budget=self.pixel_budget)
-
     def forward_train(self, images: torch.Tensor, K: torch.Tensor) -> TrainOutput:
-        x = normalised(images, self.model, IMAGENET_MEAN, IMAGENET_STD, self.constraints.stride, self.name)
+        x = normalised(images, self.model, self.mean, self.std, self.constraints.stride, self.name)
         out = depth_map(self.model(x), x, self.name, "(b, 1, h, w)")
         return TrainOutput(out.to(images.device))
 
     def extra_repr(self) -> str:
-        return f"domain={self.domain!r}, render_focal={self.render_focal}, max_depth={self.max_depth:g}"
+        return f"{super().extra_repr()}, max_depth={self.max_depth:g}"
