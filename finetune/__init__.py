@@ -5,10 +5,13 @@
 ``torchrun``; ``patchwrap.finetune.losses`` holds the seed paper's SILog loss and the families' variants.
 """
 
+from .build import build_adapter
+from .checkpoints import latest_checkpoint
 from .config import ConfigError, TrainConfig, load_config
 from .data import PatchDataset, PatchDraw
+from .forward import TrainForward, build_loss
 from .losses import CanonicalL1Loss, NoValidPixelsError, ScaleInvariantLoss, SILogLoss, valid_mask
-from .trainer import TrainForward, build_adapter, build_loss, latest_checkpoint, train
+from .trainer import train
 
 __all__ = [
     "PatchDataset",

@@ -83,7 +83,7 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 def _fixed_patch_loss(adapter, size: tuple[int, int]) -> float:
     """SILog of the adapter on a fixed set of training patches (no augmentation), in eval mode."""
     from patchwrap.finetune import PatchDataset, SILogLoss
-    from patchwrap.finetune.trainer import _Subset
+    from patchwrap.finetune.build import Subset as _Subset
 
     ds = PatchDataset(_Subset(ManifestDataset(KITTI), [0, 1]), patch_size=size, patches_per_image=12, padding=0.1,
                       augment=False, seed=123, fill=adapter.constraints.pad_value)
@@ -450,7 +450,8 @@ def test_train_log_rows_every_log_every_steps_hold_those_steps_losses(tmp_path, 
 
 
 def test_the_loss_accumulator_keeps_the_step_and_epoch_means_on_the_device():
-    from patchwrap.finetune.trainer import _Dist, _LossAccumulator
+    from patchwrap.finetune.distributed import Dist as _Dist
+    from patchwrap.finetune.run import LossAccumulator as _LossAccumulator
 
     losses = torch.rand(7, dtype=torch.float32) * 10
     acc = _LossAccumulator(_Dist(), torch.device("cpu"))
