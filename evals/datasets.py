@@ -3,7 +3,7 @@
 ``patchwrap.cameras`` camera, any model) and ``"depth_kind"`` ("z" or "distance"), and have ``"K"`` only for
 pinhole entries.
 
-Formats (DESIGN.md): KITTI annotated depth PNG uint16 / 256; NYU (BTS layout) PNG / 1000; Cityscapes
+Formats (docs/evaluation.md): KITTI annotated depth PNG uint16 / 256; NYU (BTS layout) PNG / 1000; Cityscapes
 depth = baseline fx / d with d = (p - 1) / 256 for p > 1; ``manifest.json`` lists image, depth,
 depth_scale and K or a camera block per sample (``patchwrap.data.manifest``). A missing or unreadable file raises
 an error naming the path; a KITTI image without annotated depth is skipped and counted (``skipped``), never

@@ -1,11 +1,11 @@
-"""Standard monocular-depth metrics, evaluation crops and image regions (DESIGN.md, "Evaluation").
+"""Standard monocular-depth metrics, evaluation crops and image regions (docs/evaluation.md, "Definitions").
 
 Per image, over the pixels where the ground truth is in (min_depth, max_depth) AND the prediction is
 valid AND inside the crop; valid predictions are clamped to [min_depth, max_depth]. Datasets are
 scored by averaging per-image values (the convention of the standard evaluation code) or, on
 request, by pooling pixels.
 
-Any camera (DESIGN.md "Any camera"): metrics compare like with like. ``to_depth_kind`` turns a prediction
+Any camera (docs/conventions.md "Depth kinds"): metrics compare like with like. ``to_depth_kind`` turns a prediction
 of one kind ("z" or "distance") into the ground truth's kind along the camera's unit rays rhat
 (z = distance * rhat_z; z is undefined where rhat_z <= 0, those pixels become invalid: not scored).
 ``angle_bins`` are the regions of off-axis angle (0-30-60-90-100 degrees and beyond), the fisheye
@@ -36,7 +36,7 @@ Crop = Optional[Literal["garg", "eigen", "nyu_eigen", "kb"]]
 ArrayLike = Union[np.ndarray, torch.Tensor]
 
 DEPTH_KINDS = ("z", "distance")
-#: edges (degrees off the optical axis) of the ``angle_bins``: DESIGN.md's 0-30-60-90-100, then the rest of the
+#: edges (degrees off the optical axis) of the ``angle_bins``: 0-30-60-90-100 (docs/evaluation.md), then the rest of the
 #: sphere (a panorama, a fisheye wider than 200 degrees)
 ANGLE_EDGES_DEG = (0.0, 30.0, 60.0, 90.0, 100.0, 180.0)
 #: half-width (pixels) of the band a seam's jump is measured over: the Gaussian merge blends two patches over

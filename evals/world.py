@@ -68,7 +68,7 @@ PRESETS: dict[str, Union[tuple[tuple[int, int], np.ndarray], Camera]] = {
     "panorama": Equirectangular(width=1024, height=512),
 }
 
-#: Depth kinds of ``render``: camera z-depth or distance along the ray (DESIGN.md "Any camera").
+#: Depth kinds of ``render``: camera z-depth or distance along the ray (docs/conventions.md "Depth kinds").
 DEPTH_KINDS = ("z", "distance")
 
 #: Material ids of ``cast``'s "material" map (0 = sky, nothing hit).

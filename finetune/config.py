@@ -141,7 +141,7 @@ class PatchConfig(_Section):
 
 
 class LossConfig(_Section):
-    """``auto`` picks the family's fine-tuning loss (ADAPTERS.md): ``canonical_l1`` for Metric3D,
+    """``auto`` picks the family's fine-tuning loss (docs/finetuning.md): ``canonical_l1`` for Metric3D,
     ``scale_invariant`` per image for UniDepth, ``depth_anything`` (lambda 0.5, no alpha) for Depth
     Anything V2, ``silog`` (alpha 10, lambda 0.85, the seed paper's) otherwise."""
 

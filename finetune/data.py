@@ -3,7 +3,7 @@
 ``PatchDataset`` turns any data set of the evaluation readers (items ``{"image": (H, W, 3) uint8, "depth":
 (H, W) metres, 0 = invalid, "K": (3, 3), "name"}``, optionally ``"camera"``, any ``patchwrap.cameras``
 camera, and ``"depth_kind"``, "z" or "distance") into patches extracted exactly as at inference
-(DESIGN.md "Training data", "Any camera"). Pinhole sources (a K, or a camera with ``is_pinhole``): a centre
+(docs/finetuning.md; docs/conventions.md "Any camera"). Pinhole sources (a K, or a camera with ``is_pinhole``): a centre
 drawn uniformly over the admissible ones (the layout's rule with its padding margin, so side views are
 drawn), colour bilinearly through H^-1, ground truth by z' = z r_z. Other cameras (fisheye, MEI,
 panoramas), method "warp": a patch direction drawn uniformly over the sphere cap within the camera's
@@ -68,7 +68,7 @@ class PatchDraw:
 class _Source:
     """One base item as the patches read it: ``image`` (3, H, W) float, ``depth`` (H, W) of ``depth_kind``,
     ``K`` the pinhole K (``camera.pinhole_K()`` of a non-pinhole camera), ``camera`` None for pinhole sources
-    (drawn through K as before cameras existed) or the shared instance of a non-pinhole camera."""
+    (drawn through K) or the shared instance of a non-pinhole camera."""
 
     image: torch.Tensor
     depth: np.ndarray
@@ -98,7 +98,7 @@ class PatchDataset(torch.utils.data.Dataset):
     brightness and per-channel gains in 1 +- ``jitter``). ``fill`` is the RGB in [0, 1] of patch pixels
     outside the image (the model's pad value); those pixels are not ``valid`` and carry no ground truth.
     ``down`` is the source-frame "down" direction that warp patches of non-pinhole cameras stand upright
-    about (DESIGN.md "Any camera"; their ``rotation`` is always upright).
+    about (docs/conventions.md "Any camera"; their ``rotation`` is always upright).
 
     Items may carry ``"camera"`` (a ``patchwrap.cameras`` camera or its dict, of the image's size; it
     replaces ``"K"``) and ``"depth_kind"`` (``"z"`` or ``"distance"``: what ``"depth"`` holds; default the

@@ -55,7 +55,7 @@ class TrainingLoss:
 
 
 def build_loss(cfg: LossConfig, adapter: DepthAdapter) -> TrainingLoss:
-    """The configured loss; ``auto`` is the family's own fine-tuning loss (ADAPTERS.md)."""
+    """The configured loss; ``auto`` is the family's own fine-tuning loss (docs/finetuning.md)."""
     kind = cfg.name
     if kind == "auto":
         kind = {"metric3d": "canonical_l1", "unidepth": "scale_invariant",

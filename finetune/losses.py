@@ -2,7 +2,7 @@
 
 With g = log z - log z* over the valid pixels, ``SILogLoss`` computes alpha sqrt(mean g^2 - lambda (mean g)^2),
 alpha = 10, lambda = 0.85: the form of the NeWCRFs and BTS code, which the paper cites as [33]. The paper
-prints alpha sqrt(mean g^2) - lambda (mean g)^2; DESIGN.md keeps the code's form. Pixels count when the
+prints alpha sqrt(mean g^2) - lambda (mean g)^2; patchwrap keeps the code's form. Pixels count when the
 ground truth is in (min_depth, max_depth), the prediction is positive and the optional mask allows them. A
 batch without any such pixel raises ``NoValidPixelsError`` instead of returning NaN (the trainer skips it).
 """

@@ -369,8 +369,8 @@ def _validate(adapter: DepthAdapter, dataset, cfg: TrainConfig, size, focal, dev
 
 
 def _item_camera(item: dict[str, Any]) -> Any:
-    """What an item is seen by: its pinhole ``"K"`` when it has one and no other camera (as before cameras
-    existed), else its ``"camera"`` (any ``patchwrap.cameras`` camera, or its dict)."""
+    """What an item is seen by: its pinhole ``"K"`` when it has one and no other camera, else its ``"camera"`` (any
+    ``patchwrap.cameras`` camera, or its dict)."""
     from patchwrap.cameras import as_camera
 
     camera = item.get("camera")

@@ -192,7 +192,7 @@ def predict_patches(
 
     Patches of all images go through the model in batches of ``settings.batch_size`` (``"auto"``:
     ``batch_patches``), a batch mixing images where it spans several: each batch is sampled with the cached
-    geometry (``layout_geometry``, unless ``cache=False``), run, checked, cropped/resized back to the patch
+    geometry (``GEOMETRY_CACHE``, unless ``cache=False``), run, checked, cropped/resized back to the patch
     (``plan_model_input``) and streamed into each image's ``DepthAccumulator``, so memory holds one batch of
     patches whatever their number. The finite/positive check of the model's depth is read once, at the end (one
     host synchronisation on CUDA), with ``image_range`` (the float images' (min, max) on the device, left

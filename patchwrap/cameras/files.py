@@ -3,7 +3,7 @@
 Every reader turns its file into patchwrap's camera dict form and builds the camera with
 :func:`patchwrap.cameras.camera_from_dict`, so the checks on the parameters live in one place; this module
 checks the file's own structure and says which file, key or line is wrong. Pixel convention of the result
-(DESIGN.md): pixel centres at integer coordinates, camera frame x right, y down, z forward. A missing file
+(docs/conventions.md): pixel centres at integer coordinates, camera frame x right, y down, z forward. A missing file
 raises FileNotFoundError, anything malformed ValueError.
 """
 
@@ -119,7 +119,7 @@ def read_kitti360_calibration(path: PathLike, *, max_angle_deg: Optional[float] 
     written (cv2.omnidir's convention: pixel centres at integer coordinates). ``max_angle_deg`` is the
     half-angle of the image circle; None keeps the limit of the calibration itself (the MEI fold at
     arccos(-1/xi), 116.9 deg for image_02), although the real image_02 lens sees nothing beyond 100 deg
-    (DESIGN.md, "Any camera"): pass 100 for KITTI-360's own frames.
+    (docs/cameras.md): pass 100 for KITTI-360's own frames.
     """
     p = _existing_file(path, "KITTI-360 calibration")
     return _camera_from_kitti360(_load_mapping(p, _read_text(p)), p, max_angle_deg)

@@ -1,4 +1,4 @@
-"""Pinhole intrinsics with the pixel-centre convention of DESIGN.md.
+"""Pinhole intrinsics, with pixel centres at integer coordinates (docs/conventions.md).
 
 Convention: pixel (column i, row j) is centred at x = i, y = j; an image of width W spans
 x in [-0.5, W - 0.5]. Camera frame x right, y down, z forward. No skew.

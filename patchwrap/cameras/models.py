@@ -1,4 +1,4 @@
-"""Camera models beyond pinhole: pixels to unit rays and back (DESIGN.md "Any camera").
+"""Camera models beyond pinhole: pixels to unit rays and back (docs/conventions.md "Any camera").
 
 Five models share one interface (:class:`Camera`): :class:`Pinhole`, :class:`OpenCV` (radial-tangential,
 ``cv2.projectPoints``), :class:`Fisheye` (Kannala-Brandt, ``cv2.fisheye``), :class:`Mei` (unified

@@ -808,7 +808,7 @@ def _command_camera(args: argparse.Namespace) -> tuple[Any, Optional[str]]:
 
 
 def _entry_camera(entry: ManifestEntry, root: Path, where: str) -> Any:
-    """The camera of a manifest entry: its K (pinhole without a mask: as before), else its source camera (any
+    """The camera of a manifest entry: its K (pinhole without a mask), else its source camera (any
     model, with its valid mask: ``ManifestEntry.source_camera``)."""
     if entry.camera_model == "pinhole" and entry.valid_mask is None:
         return _entry_K(entry, where)

@@ -1,4 +1,4 @@
-"""The ``manifest.json`` schema of a data folder (``../shared/data/README.md``), validated once with pydantic.
+"""The ``manifest.json`` schema of a data folder (docs/evaluation.md, "Data formats"), validated once with pydantic.
 
 A manifest is a JSON list of entries ``{"image", "depth", "depth_scale", "K" | "camera", "depth_kind",
 "valid_mask", "source"}``; paths are relative to the manifest's folder. A pinhole entry gives ``K`` (3x3) or
@@ -79,7 +79,7 @@ def _build_camera(block: dict[str, Any], image_size: Optional[tuple[int, int]] =
         raise _CameraBlockError("camera", f"'model' must be one of {', '.join(SUPPORTED_CAMERA_MODELS)}, got {model!r}")
     required, optional = _dict_fields(CAMERA_MODELS[model])
     d = dict(block)
-    if model == "pinhole":  # the old schema: a pinhole block may leave the size to the image
+    if model == "pinhole":  # a pinhole block may leave the size to the image
         for key, n in (("width", 1), ("height", 0)):
             if key not in d:
                 d[key] = _PLACEHOLDER_SIZE if image_size is None else int(image_size[n])

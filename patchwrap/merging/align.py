@@ -13,7 +13,7 @@ sample with Cauchy weights 1 / (1 + (e / c)^2) on its residual e, c = max(``ROBU
 spread), so an occluding edge inside an overlap (a fifth of its samples far off) does not drag the scales.
 
 Convention: patch depths (N, h, w) z-depth of each patch camera, 0 where not predicted; estimates are compared in
-the source frame, after the merge geometry's factor (``layout_geometry``), as natural logs; offsets are natural-log
+the source frame, after the merge geometry's factor (``patchwrap.merging.geometry``), as natural logs; offsets are natural-log
 scale factors (depth_i * exp(s_i)).
 """
 

@@ -1,4 +1,4 @@
-"""Depth kinds: z-depth or distance along the ray (DESIGN.md "Any camera"), and conversions between them.
+"""Depth kinds: z-depth or distance along the ray (docs/conventions.md "Depth kinds"), and conversions between them.
 
 The quantity every camera shares is the distance rho = ||X|| along a pixel's unit ray rhat; a pinhole's
 z-depth is rho * rhat_z, undefined at or past 90 degrees off axis. A merge returns z of ``layout.K`` for

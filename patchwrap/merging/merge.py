@@ -1,10 +1,10 @@
-"""Re-project patch depths into the image camera and merge them (seed paper eq. 14-15, DESIGN.md "Merge").
+"""Re-project patch depths into the image camera and merge them (seed paper eq. 14-15, docs/conventions.md "Merge").
 
 Convention: for image pixel p, q = H p gives the continuous patch coordinate u = (q_x, q_y) / q_z and
 r_z = q_z; the patch's z-depth z' read at the nearest patch pixel of u gives z = z' / r_z. For a ray
 layout (a non-pinhole source) q = R rhat with rhat the unit ray of p, u = pi(K' q), and z' / q_z is the
-distance along rhat (DESIGN.md "Any camera"). Weights are taken relative to the strongest patch at each pixel
-(log-domain, computed once per layout in ``layout_geometry``), so the narrow Gaussian never underflows to 0/0.
+distance along rhat (docs/conventions.md "Depth kinds"). Weights are taken relative to the strongest patch at each pixel
+(log-domain, computed once per layout in ``patchwrap.merging.geometry``), so the narrow Gaussian never underflows to 0/0.
 """
 
 from __future__ import annotations
@@ -189,7 +189,7 @@ def merge_patches(
     Patch pixels with depth <= 0 or non-finite are not merged. ``weight``: ``"gaussian"`` (eq. 14,
     centred on K_patch's principal point), ``"uniform"`` or a callable ``(u, v, h, w) -> log-weight``
     on continuous patch coordinates. ``confidence`` (N, h, w) >= 0 multiplies the weights. The geometry
-    (``layout_geometry.merge_geometry``) is cached per layout unless ``cache=False``; the pass itself keeps three
+    (``patchwrap.merging.geometry.merge_geometry``) is cached per layout unless ``cache=False``; the pass itself keeps three
     (H, W) maps whatever N. Accumulates in float32 at least, whatever the input dtype.
 
     ``align``: ``"none"``; ``"overlap"``, one scale per patch solved on the overlaps (``patchwrap.merging.align``), the

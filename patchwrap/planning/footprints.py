@@ -1,4 +1,4 @@
-"""Analytic footprints of pinhole patch cameras, for the layout planner (DESIGN.md "Layout").
+"""Analytic footprints of pinhole patch cameras, for the layout planner (docs/conventions.md "Layout planning").
 
 The footprint of a warp patch in the image is the image of its corners under H^-1 = K_image R^T K_patch^-1,
 a convex quadrilateral in front of the camera; a crop's is an axis-aligned box. Here they are evaluated in

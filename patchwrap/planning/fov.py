@@ -1,4 +1,4 @@
-"""Planning over the field of view: warp patch cameras for any source camera (DESIGN.md "Any camera").
+"""Planning over the field of view: warp patch cameras for any source camera (docs/conventions.md "Any camera").
 
 A patch of a non-pinhole source is a pinhole camera K' = ``patch_intrinsics((h, w), f')`` looking along a
 source ray d, upright about the "down" direction g (``geometry.rotation_toward_ray``). The planner places

@@ -123,7 +123,7 @@ def depth_ratio(R_patch_from_image: np.ndarray, K_image: np.ndarray, xy_image: t
 
     Convention: z-depths of one 3D point in the two frames; the point is in front of the patch
     camera iff r_z > 0. Prediction to image is z_image = z_patch / r_z, ground truth to patch
-    z_patch = z_image * r_z (DESIGN.md, depth between frames).
+    z_patch = z_image * r_z (docs/conventions.md, "Depth between frames").
     """
     row = np.asarray(R_patch_from_image, np.float64)[2] @ np.linalg.inv(np.asarray(K_image, np.float64))
     r = torch.as_tensor(row, dtype=xy_image.dtype, device=xy_image.device)

@@ -1,4 +1,4 @@
-"""Patch cameras and the layout planner (seed paper section 4.1, DESIGN.md "Layout").
+"""Patch cameras and the layout planner (seed paper section 4.1, docs/conventions.md "Layout planning").
 
 Convention: image pixels with integer centres; patch centres (x, y) in image pixels; sizes (h, w);
 K, R, H float64 3x3 with R = R_patch_from_image and H = K_patch R K_image^-1 (image to patch).
@@ -71,7 +71,7 @@ def make_patch(
 ) -> PatchCamera:
     """The patch camera of one patch centred at image point ``center``.
 
-    Convention: warp patches get K_patch of DESIGN.md (principal point ((w-1)/2, (h-1)/2), focal
+    Convention: warp patches get K_patch = [[f', 0, (w-1)/2], [0, f', (h-1)/2], [0, 0, 1]] (focal
     f', default the image fy) and R = R_z(roll) R_toward: ``roll`` (radians) turns the patch about its
     optical axis after it is aimed at the centre (R_z(a) = [[cos a, -sin a, 0], [sin a, cos a, 0],
     [0, 0, 1]]; with y down a positive roll turns the content clockwise on screen), a training
@@ -160,7 +160,7 @@ def admissible(
 ) -> np.ndarray:
     """Which of M patch centres (M, 2) (image pixels) are admissible for patches of ``size`` = (h, w): (M,) bool.
 
-    Convention: the layout's rule (DESIGN.md "Layout"): with ``padding`` 0 the footprint (the four
+    Convention: the layout's rule (docs/conventions.md "Layout planning"): with ``padding`` 0 the footprint (the four
     patch corners mapped into the image) lies inside [-0.5, W - 0.5] x [-0.5, H - 0.5] and in front of
     the camera; with ``padding`` > 0 at most that fraction of the patch (a 12 x 12 grid of patch
     points) falls outside. ``focal`` defaults to the image fy; ``roll`` (M,) radians as in ``make_patch``.
@@ -933,7 +933,7 @@ def _plan_layout(
         if method == "undistort" or (not camera.is_pinhole and method == "warp"):
             budget, default_budget = _budget(c, max_patch_pixels, patch_size, "warp")
             if method == "undistort" and default_budget:
-                budget = None  # one view at the camera's own resolution (DESIGN.md), not the many-patch bound
+                budget = None  # one view at the camera's on-axis resolution (docs/cameras.md), not the many-patch bound
             layout = plan_fov_layout(camera, constraints=c, method=method, patch_size=patch_size,
                                      num_patches=num_patches, focal=focal, padding=padding, down=down, budget=budget,
                                      undistort_fov=undistort_fov)

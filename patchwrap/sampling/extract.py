@@ -98,7 +98,7 @@ def extract_patch_batch(
     cache: bool = True,
 ) -> PatchBatch:
     """``extract_patches`` for (B, 3, H, W) and B layouts, with the validity of every patch pixel. The sampling
-    geometry comes from ``layout_geometry.GEOMETRY_CACHE`` (``cache=False``: built for this call only)."""
+    geometry comes from ``patchwrap.sampling.geometry.GEOMETRY_CACHE`` (``cache=False``: built for this call only)."""
     _check_layouts(images, layouts)
     B, C, H_img, W_img = images.shape
     counts = [len(lay) for lay in layouts]
@@ -208,7 +208,7 @@ def extract_depth(depth, layout: PatchLayout, *, sparse: Union[bool, str] = "aut
     """Ground-truth depth into each patch camera as the patch's z-depth, 0 = invalid.
 
     ``depth`` (H, W) metres of kind ``depth_kind``: "z" or "distance" along the ray (default: the source
-    camera's ``default_depth_kind``; "z" for a pinhole K). Homography layouts use z' = z r_z (DESIGN.md,
+    camera's ``default_depth_kind``; "z" for a pinhole K). Homography layouts use z' = z r_z (docs/conventions.md,
     with z the depth of ``layout.K``); ray layouts z' = rho q_z with rho the distance and q = R rhat the
     source pixel's unit ray in the patch frame. Sparse maps (LiDAR, KITTI annotated depth; ``sparse="auto"``:
     fewer than ``SPARSE_DENSITY`` of the pixels valid) are splatted: each valid point goes to the patch pixel

@@ -115,7 +115,7 @@ def _homography_points(layout: PatchLayout, device) -> tuple[torch.Tensor, torch
 def sample_points(layout: PatchLayout, device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Source pixels read by every patch pixel (N, h, w, 2) float64 and whether each sees the source (N, h, w):
     through H^-1 for homography layouts (inside [-0.5, W - 0.5] x [-0.5, H - 0.5], in front), through rays for
-    ray layouts (``ray_maps.patch_source_points``)."""
+    ray layouts (``patchwrap.sampling.rays.patch_source_points``)."""
     if layout.is_ray:
         return patch_source_points(layout, device)
     H_img, W_img = layout.image_size
