@@ -1038,7 +1038,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.command == "demo":
             from patchwrap.evals.demo import run_demo
 
-            # the pinhole demo as it always ran; another camera is run_demo's camera= (evals.demo, issue 12)
+            # the pinhole demo takes run_demo's defaults; another camera is its camera= (evals.demo, issue 12)
             options = {} if args.camera == "pinhole" else {"camera": args.camera}
             if args.out is None:
                 args.out = Path("outputs/demo" if args.camera == "pinhole" else f"outputs/demo_{args.camera}")
