@@ -64,9 +64,9 @@ def test_no_module_imports_the_bare_folder_names():
 
 
 def test_configs_and_readme_name_only_patchwrap_modules():
-    """``module:factory`` strings and ``python -m`` commands in configs and the README use the installed names."""
+    """``module:factory`` strings and ``python -m`` commands in configs, the README and docs/ use the installed names."""
     spec = re.compile(r"(?<![\w./-])(adapters|evals|finetune)\.[A-Za-z_][\w.]*(:|\s|`|$)")
-    texts = [ROOT / "README.md", *ROOT.glob("*/configs/*.yaml")]
+    texts = [ROOT / "README.md", *sorted(ROOT.glob("docs/*.md")), *ROOT.glob("*/configs/*.yaml")]
     bad = [f"{p.relative_to(ROOT)}: {m.group(0)!r}" for p in texts for m in spec.finditer(p.read_text())]
     assert not bad, bad
 
