@@ -208,8 +208,8 @@ def extract_depth(depth, layout: PatchLayout, *, sparse: Union[bool, str] = "aut
     """Ground-truth depth into each patch camera as the patch's z-depth, 0 = invalid.
 
     ``depth`` (H, W) metres of kind ``depth_kind``: "z" or "distance" along the ray (default: the source
-    camera's ``default_depth_kind``; "z" for a pinhole K). Homography layouts use z' = z r_z (DESIGN.md,
-    with z the depth of ``layout.K``); ray layouts z' = rho q_z with rho the distance and q = R rhat the
+    camera's ``default_depth_kind``; "z" for a pinhole K). Homography layouts use z' = z r_z (docs/conventions.md,
+    "Depth between frames"; z the depth of ``layout.K``); ray layouts z' = rho q_z with rho the distance and q = R rhat the
     source pixel's unit ray in the patch frame. Sparse maps (LiDAR, KITTI annotated depth; ``sparse="auto"``:
     fewer than ``SPARSE_DENSITY`` of the pixels valid) are splatted: each valid point goes to the patch pixel
     nearest its exact projection, the nearest depth wins, collisions are counted. Dense maps are
