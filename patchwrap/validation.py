@@ -3,25 +3,21 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import torch
 
 from .cameras.intrinsics import Intrinsics
-from .model.constraints import InputConstraints
-from .options import PlanOptions, check_max_patch_pixels, check_size
 
 __all__ = [
     "check_intrinsics",
     "check_intrinsics_batch",
     "check_cameras_batch",
-    "check_layout_args",
-    "check_layout_options",
+    "check_source_camera",
     "check_image",
     "check_image_range",
     "check_intrinsics_fit",
-    "check_max_patch_pixels",
 ]
 
 
@@ -85,31 +81,6 @@ def _to_numpy(K: Any, name: str) -> np.ndarray:
     return M
 
 
-def check_layout_args(
-    *, image_size: Any, method: Any, patch_size: Any, num_patches: Any, focal: Any, rows: Any, padding: Any,
-    rotation: Any, constraints: InputConstraints,
-) -> tuple[tuple[int, int], Optional[tuple[int, int]]]:
-    """Validate plan_layout's arguments; returns (image_size, patch_size)."""
-    image_size = check_size(image_size, "image_size")
-    patch_size = check_layout_options(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
-                                      rows=rows, padding=padding, rotation=rotation, constraints=constraints)
-    return image_size, patch_size
-
-
-def check_layout_options(
-    *, method: Any, patch_size: Any, num_patches: Any, focal: Any, rows: Any, padding: Any, rotation: Any,
-    constraints: InputConstraints,
-) -> Optional[tuple[int, int]]:
-    """Validate the layout settings shared by plan_layout and PatchWrapper (``PlanOptions.create``) against the
-    model's constraints; returns patch_size as (h, w)."""
-    options = PlanOptions.create(method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
-                                 rows=rows, padding=padding, rotation=rotation)
-    if not isinstance(constraints, InputConstraints):
-        raise TypeError(f"constraints must be an InputConstraints, got {type(constraints).__name__}")
-    options.check_constraints(constraints)
-    return options.patch_size
-
-
 def check_image_range(lo: float, hi: float, name: str = "image") -> None:
     """Refuse float images with non-finite values or values outside [0, 1] (``lo``, ``hi``: their min and max)."""
     if not (math.isfinite(lo) and math.isfinite(hi)):
@@ -158,11 +129,23 @@ def check_image(image: Any, name: str = "image", *, check_range: bool = True) ->
     return t, was_numpy, batched
 
 
+def check_source_camera(camera: Any, image_size: tuple[int, int], name: str = "camera") -> Any:
+    """The one camera of an image of size (H, W), as a ``patchwrap.cameras`` camera: a pinhole K (3x3, tensor,
+    nested list, ``Intrinsics``) becomes a ``Pinhole`` (checked to fit the image), a camera or its dict is checked
+    to have the image's size."""
+    from .cameras import Camera, Pinhole, as_camera
+
+    if isinstance(camera, (Camera, dict)):
+        return as_camera(camera, image_size, name)
+    K = check_intrinsics(camera, name)
+    check_intrinsics_fit(K, image_size, name)
+    return Pinhole.from_matrix(K, image_size)
+
+
 def check_cameras_batch(camera: Any, batch: int, image_size: tuple[int, int], name: str = "camera") -> list[Any]:
-    """A camera per image of size (H, W): pinhole Ks become float64 3x3 arrays (checked to fit the image),
-    ``patchwrap.cameras`` cameras are checked to have the image's size. One camera (shared), a (B, 3, 3) K,
-    or a sequence of B of either."""
-    from .cameras import Camera, as_camera
+    """A camera per image of size (H, W), each a ``patchwrap.cameras`` camera (``check_source_camera``: a pinhole
+    K becomes a ``Pinhole``). One camera (shared), a (B, 3, 3) K, or a sequence of B of either."""
+    from .cameras import Camera, Pinhole, as_camera
 
     if isinstance(camera, Camera):
         return [as_camera(camera, image_size, name)] * batch
@@ -173,6 +156,9 @@ def check_cameras_batch(camera: Any, batch: int, image_size: tuple[int, int], na
     if isinstance(camera, dict):
         return [as_camera(camera, image_size, name)] * batch
     Ks = check_intrinsics_batch(camera, batch, name)
+    cameras: dict[int, Any] = {}
     for i, K in enumerate(Ks):
-        check_intrinsics_fit(K, image_size, name if len(Ks) == 1 or Ks[0] is K else f"{name}[{i}]")
-    return Ks
+        if id(K) not in cameras:
+            check_intrinsics_fit(K, image_size, name if len(Ks) == 1 or Ks[0] is K else f"{name}[{i}]")
+            cameras[id(K)] = Pinhole.from_matrix(K, image_size)
+    return [cameras[id(K)] for K in Ks]

@@ -25,10 +25,11 @@ from .merging.depth_kinds import DepthKind, default_depth_kind, point_map
 from .merging.merge import MergedDepth, Weight
 from .model.adapter import CallableAdapter, as_patch_model, model_device
 from .model.constraints import InputConstraints
+from .options import PlanOptions
 from .planning.fov import DEFAULT_UNDISTORT_FOV
 from .planning.geometry import DEFAULT_DOWN, Rotation
 from .planning.patch import Method, PatchLayout
-from .planning.plan import _plan_layout
+from .planning.plan import plan_checked
 from .run import WrapperSettings, predict_patches, warn_user
 from .validation import check_cameras_batch, check_image
 
@@ -200,17 +201,11 @@ class PatchWrapper:
     def _layout(self, size: tuple[int, int], camera: Any, constraints: InputConstraints) -> PatchLayout:
         s = self.settings
         planned = []
-        if isinstance(camera, Camera):
-            exact, arrays = camera_cache_key(camera)
-        else:
-            exact, arrays = ("K",), (camera,)
+        exact, arrays = camera_cache_key(camera)
 
         def build() -> PatchLayout:
             planned.append(True)
-            return _plan_layout(size, camera, constraints=constraints, method=s.method, patch_size=s.patch_size,
-                                num_patches=s.num_patches, focal=s.focal, rows=s.rows, padding=s.padding,
-                                rotation=s.rotation, max_patch_pixels=s.max_patch_pixels, down=s.down,
-                                undistort_fov=s.undistort_fov)
+            return plan_checked(size, camera, constraints, s)
 
         layout = self._layouts.get((size, constraints, exact), arrays, build)
         if planned:
@@ -338,16 +333,16 @@ class PatchWrapper:
         settings = self.settings.model_copy(update={"align": "none"})
         out = []
         for b, (lay, kind) in enumerate(zip(layouts, kinds)):
-            method = "full" if lay.camera is None or lay.camera.is_pinhole else "undistort"
+            method = "full" if lay.camera.is_pinhole else "undistort"
             anchor_settings = settings.model_copy(update={"method": method, "patch_size": None, "num_patches": None,
                                                           "focal": None, "rows": 1, "padding": None})
-            camera = lay.camera if lay.camera is not None else lay.K
-            exact, arrays = camera_cache_key(camera) if isinstance(camera, Camera) else (("K",), (camera,))
+            camera = lay.camera
+            exact, arrays = camera_cache_key(camera)
+            options = PlanOptions(method=method, max_patch_pixels=settings.max_patch_pixels, down=settings.down,
+                                  undistort_fov=settings.undistort_fov)
 
-            def build(size=lay.image_size, camera=camera, method=method) -> PatchLayout:
-                return _plan_layout(size, camera, constraints=constraints, method=method,
-                                    max_patch_pixels=settings.max_patch_pixels, down=settings.down,
-                                    undistort_fov=settings.undistort_fov)
+            def build(size=lay.image_size, camera=camera, options=options) -> PatchLayout:
+                return plan_checked(size, camera, constraints, options)
 
             anchor_layout = self._layouts.get((lay.image_size, constraints, exact, "anchor", method), arrays, build)
             (merged,) = predict_patches(self._call, [images[b]], [anchor_layout], constraints=constraints,
@@ -360,7 +355,7 @@ class PatchWrapper:
         if kind != "z":
             return
         for lay in layouts:
-            if lay.camera is not None and not lay.camera.is_pinhole and lay.camera.max_angle >= math.pi / 2:
+            if not lay.camera.is_pinhole and lay.camera.max_angle >= math.pi / 2:
                 self._warn_once("z_past_90", "z-depth is undefined for rays at or past 90 degrees off axis: those "
                                 f"pixels of the {lay.camera.model} camera are masked (valid=False); ask for "
                                 "depth_kind='distance' to keep them (warned once per wrapper)", RuntimeWarning)

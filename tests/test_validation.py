@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from patchwrap.validation import check_intrinsics_fit, check_max_patch_pixels
+from patchwrap.options import check_max_patch_pixels
+from patchwrap.validation import check_intrinsics_fit
 
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
 

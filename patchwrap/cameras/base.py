@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+import weakref
 from collections.abc import Callable
-from functools import cached_property
 from typing import Any, ClassVar, Optional
 
 import numpy as np
@@ -40,6 +41,11 @@ from ._solvers import StartsOfRows
 
 #: Default max_angle of Pinhole and OpenCV cameras: just under 90 degrees (their rays need Z > 0).
 PINHOLE_MAX_ANGLE = math.pi / 2 - 1e-9
+
+#: The per-pixel model geometry of live cameras, by identity (a camera is immutable): computed once per camera and
+#: shared by its ``with_mask`` / ``with_max_angle`` copies, dropped with the camera.
+_GEOMETRY_CELLS: weakref.WeakKeyDictionary[Any, dict[str, Any]] = weakref.WeakKeyDictionary()
+_CELLS_LOCK = threading.Lock()
 
 
 class Camera:
@@ -224,10 +230,12 @@ class Camera:
             dtype = torch.float32
         return torch.from_numpy(out).to(device=device, dtype=dtype), torch.from_numpy(valid).to(device=device)
 
-    @cached_property
+    @property
     def _geometry_cell(self) -> dict[str, Any]:
-        """Holds ``_model_geometry`` once computed; ``with_mask`` / ``with_max_angle`` copies share the cell."""
-        return {}
+        """Holds ``_model_geometry`` once computed (in ``_GEOMETRY_CELLS``, never on the camera);
+        ``with_mask`` / ``with_max_angle`` copies share the cell."""
+        with _CELLS_LOCK:
+            return _GEOMETRY_CELLS.setdefault(self, {})
 
     @property
     def _model_geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -349,7 +357,9 @@ class Camera:
 
     def _sharing_geometry(self, camera: Camera) -> Camera:
         """camera (same model parameters as self) shares self's per-pixel rays, computed at most once."""
-        camera.__dict__["_geometry_cell"] = self._geometry_cell
+        cell = self._geometry_cell
+        with _CELLS_LOCK:
+            _GEOMETRY_CELLS[camera] = cell
         return camera
 
     def to_dict(self) -> dict[str, Any]:

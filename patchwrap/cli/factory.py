@@ -13,7 +13,7 @@ import torch
 
 from ..model.constraints import InputConstraints
 from ..model.registry import get_adapter, import_object
-from ..validation import check_layout_options
+from ..options import PlanOptions
 from ..wrapper import PatchWrapper
 from .common import UNDISTORT_FOV_DEG, MissingInputError, UsageError
 
@@ -47,9 +47,8 @@ def build_wrapper(args: argparse.Namespace) -> PatchWrapper:
                    down=getattr(args, "down", (0.0, 1.0, 0.0)),
                    undistort_fov=getattr(args, "undistort_fov", UNDISTORT_FOV_DEG))
     try:  # the options alone (the model's own constraints are checked when the wrapper is built)
-        check_layout_options(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches,
-                             focal=args.focal, rows=args.rows, padding=args.padding, rotation=args.rotation,
-                             constraints=InputConstraints())
+        PlanOptions.create(method=args.method, patch_size=args.patch_size, num_patches=args.num_patches,
+                           focal=args.focal, rows=args.rows, padding=args.padding, rotation=args.rotation)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     if args.constraints is not None:

@@ -29,7 +29,7 @@ DEPTH_KINDS = ("z", "distance")
 
 def default_depth_kind(layout: PatchLayout) -> DepthKind:
     """The source camera's own kind: "z" for a pinhole K, pinhole and OpenCV cameras, else "distance"."""
-    return "z" if layout.camera is None else layout.camera.default_depth_kind
+    return layout.camera.default_depth_kind
 
 
 def _pinhole_ray_norm(K: np.ndarray, size: tuple[int, int], device) -> torch.Tensor:
@@ -52,17 +52,18 @@ def depth_kind_factor(layout: PatchLayout, kind: DepthKind, device=None
     if kind not in DEPTH_KINDS:
         raise ValueError(f"depth_kind must be 'z' or 'distance', got {kind!r}")
     camera = layout.camera
-    pinhole_z = layout.depth_kind == "z" and (camera is None or camera.is_pinhole)  # z of layout.K is the truth
+    pinhole_z = layout.depth_kind == "z" and camera.is_pinhole  # z of layout.K is the truth
     factor = None
     if layout.depth_kind == "z" and not (pinhole_z and kind == "z"):
         factor = _pinhole_ray_norm(layout.K, layout.image_size, device)  # z of layout.K -> distance
     if kind == "z" and not pinhole_z:
         rz = source_rays(layout, device)[0][..., 2]  # distance -> z along the camera's true rays
         factor = torch.where(rz > 0, rz if factor is None else factor * rz, torch.zeros_like(rz))
-    if factor is None and (camera is None or (camera.is_pinhole and camera.mask is None)):
+    plain = camera.is_pinhole and camera.mask is None  # every pixel sees the scene
+    if factor is None and plain:
         return None, None
     seen = None
-    if camera is not None:
+    if not plain:
         seen = torch.as_tensor(source_valid(layout), device=device)
     if factor is not None:
         seen = factor > 0 if seen is None else seen & (factor > 0)

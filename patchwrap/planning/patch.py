@@ -94,12 +94,15 @@ class PatchLayout:
     down: tuple[float, float, float] = DEFAULT_DOWN
     solid_angle_coverage: float = field(default=float("nan"))
 
+    def __post_init__(self) -> None:
+        # the one place a pinhole K becomes its camera: every layout holds its source camera
+        if self.camera is None:
+            object.__setattr__(self, "camera", Pinhole.from_matrix(self.K, image_size=self.image_size))
+
     @property
     def source_camera(self) -> Camera:
-        """The source camera: ``camera``, or the pinhole of ``K`` and ``image_size``."""
-        if self.camera is not None:
-            return self.camera
-        return Pinhole.from_matrix(self.K, image_size=self.image_size)
+        """The source camera (``camera``: given, or the pinhole of ``K`` and ``image_size`` when built from a K)."""
+        return self.camera
 
     @property
     def is_ray(self) -> bool:
@@ -169,7 +172,7 @@ class PatchLayout:
             return f"full layout: 1 patch: the whole {H_img}x{W_img} image{seen}"
         n = len(self)
         what = f"the {H_img}x{W_img} image"
-        if self.camera is not None and not self.camera.is_pinhole:
+        if not self.camera.is_pinhole:
             what = f"the valid pixels of the {H_img}x{W_img} {self.camera.model} image"
             if self.is_ray and self.solid_angle_coverage == self.solid_angle_coverage:
                 what += f" ({100 * self.solid_angle_coverage:.1f}% of its solid angle)"

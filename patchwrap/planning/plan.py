@@ -9,19 +9,20 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import replace
-from typing import Literal, Optional, Union
+from typing import Any, Literal, Optional, Union
 
 import numpy as np
 
-from ..cameras import Camera, as_camera
+from ..cameras import Camera
 from ..model.constraints import InputConstraints
 from ..model.model_input import plan_model_input
+from ..options import PlanOptions, check_size
 from .fov import DEFAULT_UNDISTORT_FOV, plan_fov_layout
 from .geometry import DEFAULT_DOWN, Rotation
 from .patch import Method, PatchLayout
 from .pinhole import plan_pinhole_layout
 
-__all__ = ["plan_layout", "input_scale", "DEFAULT_MAX_PATCH_PIXELS"]
+__all__ = ["plan_layout", "plan_checked", "input_scale", "DEFAULT_MAX_PATCH_PIXELS"]
 
 #: Pixels per patch when nothing else bounds the patch (no ``pixel_budget``, ``pixel_range`` or ``input_size``
 #: in the constraints, no ``patch_size``): ``max_patch_pixels="auto"`` plans under it and warns when it binds.
@@ -101,41 +102,38 @@ def _budget(c: InputConstraints, max_patch_pixels, patch_size, method: Method) -
     return DEFAULT_MAX_PATCH_PIXELS, True
 
 
-def _plan_layout(
-    image_size, K, *, constraints=None, method: Method = "warp", patch_size=None, num_patches=None, focal=None,
-    rows: int = 1, padding: Optional[float] = None, rotation: Rotation = "upright", max_patch_pixels="auto",
-    down=DEFAULT_DOWN, undistort_fov: float = DEFAULT_UNDISTORT_FOV,
-) -> PatchLayout:
-    """plan_layout without warnings: what it would warn about is in the layout's ``notes``."""
-    from ..validation import check_intrinsics, check_intrinsics_fit, check_layout_args, check_max_patch_pixels
+def _plan_layout(image_size: tuple[int, int], K: Any, *, constraints: Optional[InputConstraints] = None,
+                 **options: Any) -> PatchLayout:
+    """plan_layout without warnings (what it would warn about is in the layout's ``notes``): the arguments are
+    checked here, once, and ``plan_checked`` does the work."""
+    from ..validation import check_source_camera
 
     c = constraints if constraints is not None else InputConstraints()
-    image_size, patch_size = check_layout_args(
-        image_size=image_size, method=method, patch_size=patch_size, num_patches=num_patches, focal=focal,
-        rows=rows, padding=padding, rotation=rotation, constraints=c,
-    )
-    max_patch_pixels = check_max_patch_pixels(max_patch_pixels)
-    camera = None
-    if isinstance(K, Camera):
-        camera = as_camera(K, image_size, "camera")
-        if method == "undistort" or (not camera.is_pinhole and method == "warp"):
-            budget, default_budget = _budget(c, max_patch_pixels, patch_size, "warp")
-            if method == "undistort" and default_budget:
-                budget = None  # one view at the camera's own resolution, not the many-patch bound
-            layout = plan_fov_layout(camera, constraints=c, method=method, patch_size=patch_size,
-                                     num_patches=num_patches, focal=focal, padding=padding, down=down, budget=budget,
-                                     undistort_fov=undistort_fov)
-            return replace(layout, model_view=_model_view(layout, c))
-        K = camera.pinhole_K()
-    elif method == "undistort":
-        camera = as_camera(K, image_size, "K")
-        return _plan_layout(image_size, camera, constraints=c, method=method, patch_size=patch_size,
-                            num_patches=num_patches, focal=focal, padding=padding, max_patch_pixels=max_patch_pixels,
-                            down=down, undistort_fov=undistort_fov)
-    K_image = check_intrinsics(K, "K")
-    check_intrinsics_fit(K_image, image_size, "K")
-    padding = 0.0 if padding is None else padding
-    budget, default_budget = _budget(c, max_patch_pixels, patch_size, method)
-    layout = plan_pinhole_layout(image_size, K_image, c, method, patch_size, num_patches, focal, rows, padding,
-                                 rotation, budget, default_budget)
+    size = check_size(image_size, "image_size")
+    plan_options = PlanOptions.create(**options)
+    if not isinstance(c, InputConstraints):
+        raise TypeError(f"constraints must be an InputConstraints, got {type(c).__name__}")
+    plan_options.check_constraints(c)
+    return plan_checked(size, check_source_camera(K, size, "camera" if isinstance(K, Camera) else "K"), c, plan_options)
+
+
+def plan_checked(image_size: tuple[int, int], camera: Camera, constraints: InputConstraints, options: PlanOptions
+         ) -> PatchLayout:
+    """The layout of checked arguments: ``camera`` of ``image_size``, ``options`` (a ``PlanOptions``, or settings
+    that extend it). Pinhole sources (and OpenCV without distortion) go to the pinhole planner, other cameras and
+    ``undistort`` views to the field-of-view planner; crops and ``full`` of a non-pinhole source see it as the
+    pinhole ``camera.pinhole_K()``."""
+    c, o = constraints, options
+    if o.method == "undistort" or (not camera.is_pinhole and o.method == "warp"):
+        budget, default_budget = _budget(c, o.max_patch_pixels, o.patch_size, "warp")
+        if o.method == "undistort" and default_budget:
+            budget = None  # one view at the camera's own resolution, not the many-patch bound
+        layout = plan_fov_layout(camera, constraints=c, method=o.method, patch_size=o.patch_size,
+                                 num_patches=o.num_patches, focal=o.focal, padding=o.padding, down=o.down,
+                                 budget=budget, undistort_fov=o.undistort_fov)
+        return replace(layout, model_view=_model_view(layout, c))
+    padding = 0.0 if o.padding is None else o.padding
+    budget, default_budget = _budget(c, o.max_patch_pixels, o.patch_size, o.method)
+    layout = plan_pinhole_layout(image_size, camera.pinhole_K(), c, o.method, o.patch_size, o.num_patches, o.focal,
+                                 o.rows, padding, o.rotation, budget, default_budget)
     return replace(layout, camera=camera, model_view=_model_view(layout, c))

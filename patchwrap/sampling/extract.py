@@ -221,13 +221,13 @@ def extract_depth(depth, layout: PatchLayout, *, sparse: Union[bool, str] = "aut
     elif not isinstance(sparse, bool):
         raise ValueError(f"sparse must be True, False or 'auto', got {sparse!r}")
     camera = layout.camera
-    kind = depth_kind if depth_kind is not None else ("z" if camera is None else camera.default_depth_kind)
+    kind = depth_kind if depth_kind is not None else camera.default_depth_kind
     if kind not in ("z", "distance"):
         raise ValueError(f"depth_kind must be 'z' or 'distance', got {kind!r}")
     if layout.is_ray:
         rho = _distance(z_img, layout, kind)
         return _splat_rays(rho, layout) if sparse else _sample_rays(rho, layout)
-    if kind == "distance" or (camera is not None and not camera.is_pinhole):
+    if kind == "distance" or not camera.is_pinhole:
         # the patches see the source as the pinhole K: its z-depth is the distance over |K^-1 p|
         z_img = _pinhole_z(_distance(z_img, layout, kind), layout.K)
     return _splat_depth(z_img, layout) if sparse else _sample_depth(z_img, layout)

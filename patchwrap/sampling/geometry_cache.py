@@ -50,17 +50,15 @@ def _camera_key(camera: Camera) -> tuple[Hashable, tuple[np.ndarray, ...]]:
 
 def source_camera_key(layout: PatchLayout) -> tuple[Hashable, tuple[np.ndarray, ...]]:
     """(exact part, float arrays) of a layout's source camera for ``ToleranceCache``: ``camera_cache_key`` of
-    ``layout.camera``, else the image size (exact) and K (compared within the cache's tolerance)."""
-    if layout.camera is not None:
-        return _camera_key(layout.camera)
-    return ("K", tuple(layout.image_size)), (np.asarray(layout.K, np.float64),)
+    ``layout.camera``."""
+    return _camera_key(layout.camera)
 
 
 def layout_cache_key(layout: PatchLayout) -> tuple[Hashable, tuple[np.ndarray, ...]]:
     """(exact part, float arrays) of a layout's content for ``ToleranceCache``: sizes, method, patch count, crop
     offsets and the camera model are exact; K, the patch intrinsics and rotations and the camera's parameters are
     compared within the cache's relative tolerance."""
-    cam_exact, cam_arrays = _camera_key(layout.camera) if layout.camera is not None else (None, ())
+    cam_exact, cam_arrays = _camera_key(layout.camera)
     crops = tuple(p.crop_offset for p in layout.patches) if layout.patches[0].is_crop else None
     exact = (tuple(layout.image_size), tuple(layout.patch_size), layout.method, len(layout), crops, cam_exact)
     arrays = (np.asarray(layout.K, np.float64), np.stack([p.K for p in layout.patches]),
