@@ -26,6 +26,8 @@ from typing import Any, Literal, Optional, Union
 import numpy as np
 import torch
 
+from patchwrap.options import DEPTH_KINDS
+
 __all__ = ["METRIC_KEYS", "depth_metrics", "aggregate", "crop_mask", "region_masks", "scored_pixels", "Crop",
            "DEPTH_KINDS", "ANGLE_EDGES_DEG", "to_depth_kind", "angle_bins", "angle_bin_names", "seam_score",
            "seam_samples", "SEAM_BAND"]
@@ -35,7 +37,6 @@ Crop = Optional[Literal["garg", "eigen", "nyu_eigen", "kb"]]
 
 ArrayLike = Union[np.ndarray, torch.Tensor]
 
-DEPTH_KINDS = ("z", "distance")
 #: edges (degrees off the optical axis) of the ``angle_bins``: 0-30-60-90-100 (docs/evaluation.md), then the rest of the
 #: sphere (a panorama, a fisheye wider than 200 degrees)
 ANGLE_EDGES_DEG = (0.0, 30.0, 60.0, 90.0, 100.0, 180.0)

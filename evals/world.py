@@ -38,6 +38,7 @@ import torch
 
 from patchwrap.cameras import Camera, Equirectangular, Fisheye, Mei, Pinhole, camera_from_dict
 from patchwrap.data.io import atomic_write, write_depth_png, write_image, write_json
+from patchwrap.options import DEPTH_KINDS
 
 __all__ = ["PRESETS", "MATERIALS", "preset_camera", "preset_source_camera", "preset_pose", "CameraPose", "Street",
            "make_street", "random_pose", "cast", "render", "render_frame", "StreetWorld", "TRAIN_SEEDS", "TEST_SEEDS",
@@ -69,7 +70,6 @@ PRESETS: dict[str, Union[tuple[tuple[int, int], np.ndarray], Camera]] = {
 }
 
 #: Depth kinds of ``render``: camera z-depth or distance along the ray (docs/conventions.md "Depth kinds").
-DEPTH_KINDS = ("z", "distance")
 
 #: Material ids of ``cast``'s "material" map (0 = sky, nothing hit).
 MATERIALS: dict[str, int] = {

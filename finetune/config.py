@@ -129,7 +129,7 @@ class PatchConfig(_Section):
     size: Optional[tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]]] = None
     focal: Optional[float] = Field(None, gt=0, allow_inf_nan=False)
     patches_per_image: int = Field(4, ge=1)
-    #: None: 0 for pinhole sources, ``patchwrap.planning.fov.DEFAULT_FOV_PADDING`` for warp patches of other cameras.
+    #: None: 0 for pinhole sources, ``patchwrap.options.DEFAULT_FOV_PADDING`` for warp patches of other cameras.
     padding: Optional[float] = Field(None, ge=0.0, lt=1.0)
     rotation: Literal["upright", "paper"] = "upright"
     #: The "down" direction of upright patches in the source camera frame (gravity, when the rig is not level).

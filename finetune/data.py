@@ -32,8 +32,8 @@ import torch
 
 from patchwrap.cameras import Camera, as_camera, camera_cache_key
 from patchwrap.cameras.intrinsics import Intrinsics
-from patchwrap.planning.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
-from patchwrap.planning.geometry import DEFAULT_DOWN, Rotation
+from patchwrap.options import DEFAULT_DOWN, DEFAULT_FOV_PADDING, DEPTH_KINDS, Rotation
+from patchwrap.planning.fov import admissible_directions, make_ray_patch
 from patchwrap.planning.intervals import admissible
 from patchwrap.planning.patch import PatchCamera, PatchLayout, make_patch
 from patchwrap.sampling.extract import extract_depth, extract_patch_batch
@@ -94,7 +94,7 @@ class PatchDataset(torch.utils.data.Dataset):
     (integer-offset crops, f' = f) or ``"full"`` (the whole image; ``patch_size`` must then be the image
     size or None). ``padding`` is the largest share of a patch outside the image (pinhole sources; default 0)
     or off the camera's valid pixels (warp patches of other cameras; default
-    ``patchwrap.planning.fov.DEFAULT_FOV_PADDING``). ``augment`` switches on the flip (probability
+    ``patchwrap.options.DEFAULT_FOV_PADDING``). ``augment`` switches on the flip (probability
     ``flip_probability``), the roll (uniform in +-``max_roll_deg``, warp only) and the colour jitter (gamma,
     brightness and per-channel gains in 1 +- ``jitter``). ``fill`` is the RGB in [0, 1] of patch pixels
     outside the image (the model's pad value); those pixels are not ``valid`` and carry no ground truth.
@@ -224,7 +224,7 @@ class PatchDataset(torch.utils.data.Dataset):
         kind = item.get("depth_kind")
         if kind is None:
             kind = "z" if camera is None else camera.default_depth_kind
-        if kind not in ("z", "distance"):
+        if kind not in DEPTH_KINDS:
             raise ValueError(f"dataset item {index}: depth_kind must be 'z' or 'distance', got {kind!r}")
         entry = _Source(image, depth, K, camera, kind, str(item.get("name", index)))
         self._cache[index] = entry

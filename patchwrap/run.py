@@ -19,14 +19,14 @@ from typing import Any, Literal, Optional, Union
 import torch
 from pydantic import ConfigDict, field_validator
 
-from .merging.align import Align, PatchScales, align_patches
-from .merging.depth_kinds import DepthKind, default_depth_kind
+from .merging.align import PatchScales, align_patches
+from .merging.depth_kinds import default_depth_kind
 from .merging.geometry import merge_geometry
 from .merging.merge import DepthAccumulator, MergedDepth, clean_depth, complete_patches
 from .model.adapter import PatchModel
 from .model.constraints import InputConstraints
 from .model.model_input import InputTransform, plan_model_input
-from .options import InvalidDepth, PlanOptions
+from .options import Align, DepthKind, InvalidDepth, PlanOptions
 from .planning.patch import PatchLayout
 from .planning.plan import input_scale
 from .sampling.extract import fill_values, sample_patches, source_for_sampling

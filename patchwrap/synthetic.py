@@ -15,6 +15,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
+from .options import DEPTH_KINDS
 from .planning.geometry import pixel_grid, pixel_rays
 from .validation import check_intrinsics
 
@@ -54,7 +55,7 @@ def render_scene(image_size: tuple[int, int], camera: Any, depth_kind: Optional[
         rays = _rays(check_intrinsics(camera, "K"), image_size)
         valid = torch.ones(tuple(image_size), dtype=torch.bool)
         kind = depth_kind or "z"
-    if kind not in ("z", "distance"):
+    if kind not in DEPTH_KINDS:
         raise ValueError(f"depth_kind must be 'z' or 'distance', got {depth_kind!r}")
     dist = scene_distance(rays)
     n = rays / rays.norm(dim=-1, keepdim=True)

@@ -20,15 +20,13 @@ import torch
 
 from .cache import ToleranceCache
 from .cameras import Camera, camera_cache_key
-from .merging.align import Align, PatchScales
-from .merging.depth_kinds import DepthKind, default_depth_kind, point_map
+from .merging.align import PatchScales
+from .merging.depth_kinds import default_depth_kind, point_map
 from .merging.merge import MergedDepth, Weight
 from .model.adapter import CallableAdapter, as_patch_model, model_device
 from .model.constraints import InputConstraints
-from .options import PlanOptions
-from .planning.fov import DEFAULT_UNDISTORT_FOV
-from .planning.geometry import DEFAULT_DOWN, Rotation
-from .planning.patch import Method, PatchLayout
+from .options import DEFAULT_DOWN, DEFAULT_UNDISTORT_FOV, DEPTH_KINDS, Align, DepthKind, Method, PlanOptions, Rotation
+from .planning.patch import PatchLayout
 from .planning.plan import plan_checked
 from .run import WrapperSettings, predict_patches, warn_user
 from .validation import check_cameras_batch, check_image
@@ -238,7 +236,7 @@ class PatchWrapper:
         camera = K if camera is None else camera
         if camera is None:
             raise TypeError("predict() needs the camera: predict(image, K) with a 3x3 K, or a patchwrap.cameras camera")
-        if depth_kind is not None and depth_kind not in ("z", "distance"):
+        if depth_kind is not None and depth_kind not in DEPTH_KINDS:
             raise ValueError(f"depth_kind must be 'z', 'distance' or None, got {depth_kind!r}")
         if isinstance(image, (list, tuple)):
             if not all(isinstance(im, (np.ndarray, torch.Tensor)) for im in image):

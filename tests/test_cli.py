@@ -415,8 +415,7 @@ def test_help_shows_every_default_and_no_markup(capsys):
 def test_the_help_defaults_are_the_core_defaults():
     from patchwrap.cli.common import FOV_PADDING, UNDISTORT_FOV_DEG
     from patchwrap.cli.parser import build_parser
-    from patchwrap.planning.fov import DEFAULT_FOV_PADDING, DEFAULT_UNDISTORT_FOV
-    from patchwrap.planning.geometry import DEFAULT_DOWN
+    from patchwrap.options import DEFAULT_DOWN, DEFAULT_FOV_PADDING, DEFAULT_UNDISTORT_FOV
 
     assert UNDISTORT_FOV_DEG == DEFAULT_UNDISTORT_FOV and FOV_PADDING == DEFAULT_FOV_PADDING
     args = build_parser().parse_args(["predict", "--demo", "--model", ORACLE])

@@ -15,7 +15,8 @@ from patchwrap import Intrinsics, PatchLayout, extract_depth, extract_patches, m
 from patchwrap.cameras import Camera, Equirectangular, Fisheye, OpenCV, Pinhole, camera_from_dict
 from patchwrap.evals.datasets import ManifestDataset
 from patchwrap.finetune.data import PatchDataset
-from patchwrap.planning.fov import DEFAULT_FOV_PADDING, admissible_directions, make_ray_patch
+from patchwrap.options import DEFAULT_FOV_PADDING
+from patchwrap.planning.fov import admissible_directions, make_ray_patch
 from patchwrap.sampling.geometry_cache import GEOMETRY_CACHE
 from patchwrap.synthetic import DistanceOracle, render_scene, scene_distance
 

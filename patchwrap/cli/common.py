@@ -11,6 +11,8 @@ import math
 import re
 from typing import TYPE_CHECKING, Optional
 
+from ..options import DEFAULT_FOV_PADDING, DEFAULT_UNDISTORT_FOV
+
 if TYPE_CHECKING:
     import numpy as np
 
@@ -18,10 +20,10 @@ __all__ = ["UsageError", "MissingInputError", "UNDISTORT_FOV_DEG", "FOV_PADDING"
            "plural", "singular_counts", "one_line", "parse_size", "parse_batch_size", "parse_max_pixels",
            "parse_positive_int", "parse_down", "parse_fov", "parse_device", "parse_K"]
 
-#: ``--undistort-fov`` default: ``patchwrap.planning.fov.DEFAULT_UNDISTORT_FOV`` (not imported here: it would import torch).
-UNDISTORT_FOV_DEG = 120.0
-#: ``--padding`` default of non-pinhole cameras: ``patchwrap.planning.fov.DEFAULT_FOV_PADDING`` (shown in the help only).
-FOV_PADDING = 0.25
+#: ``--undistort-fov`` default.
+UNDISTORT_FOV_DEG = DEFAULT_UNDISTORT_FOV
+#: ``--padding`` default of non-pinhole cameras (shown in the help only).
+FOV_PADDING = DEFAULT_FOV_PADDING
 #: ``predict --demo``: the generated scene's (H, W) and horizontal field of view, degrees.
 DEMO_SIZE = (375, 1242)
 DEMO_HFOV_DEG = 100.0

@@ -20,18 +20,16 @@ scale factors (depth_i * exp(s_i)).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Optional
 
 import numpy as np
 import torch
 
 from .geometry import MergeGeometry
 
-__all__ = ["Align", "ALIGN_MODES", "PatchScales", "overlap_log_ratios", "anchor_log_ratios", "solve_patch_scales",
+__all__ = ["PatchScales", "overlap_log_ratios", "anchor_log_ratios", "solve_patch_scales",
            "anchor_offsets", "align_patches"]
 
-Align = Literal["none", "overlap", "anchor"]
-ALIGN_MODES = ("none", "overlap", "anchor")
 
 #: The smallest scale of the reweighting, in log units: samples much further than it from the fit weigh little.
 ROBUST_LOG = 0.01

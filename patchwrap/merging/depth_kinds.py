@@ -10,12 +10,13 @@ Convention: source pixels with integer centres; camera frame x right, y down, z 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal, Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 import torch
 
 from ..cameras import Camera
+from ..options import DEPTH_KINDS, DepthKind
 from ..planning.geometry import pixel_grid, pixel_rays
 
 if TYPE_CHECKING:
@@ -23,8 +24,6 @@ if TYPE_CHECKING:
 
 __all__ = ["DepthKind", "DEPTH_KINDS", "default_depth_kind", "depth_kind_factor", "point_map"]
 
-DepthKind = Literal["z", "distance"]
-DEPTH_KINDS = ("z", "distance")
 
 
 def default_depth_kind(layout: PatchLayout) -> DepthKind:

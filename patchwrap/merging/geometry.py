@@ -21,11 +21,12 @@ from typing import Optional, Union
 import numpy as np
 import torch
 
+from ..options import DepthKind
 from ..planning.geometry import footprint
 from ..planning.patch import PatchLayout
 from ..sampling.geometry_cache import cached_geometry, tensor_bytes
 from ..sampling.rays import patch_boxes, source_rays
-from .depth_kinds import DepthKind, depth_kind_factor
+from .depth_kinds import depth_kind_factor
 
 __all__ = ["MergeGeometry", "PatchFootprint", "merge_geometry", "footprint_box", "dominant_patch",
            "LOG_WEIGHT_FLOOR"]

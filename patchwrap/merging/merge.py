@@ -16,9 +16,9 @@ from typing import Literal, Optional, Union
 
 import torch
 
+from ..options import ALIGN_MODES, DEPTH_KINDS, Align, DepthKind
 from ..planning.patch import PatchLayout
-from .align import ALIGN_MODES, Align, PatchScales, align_patches
-from .depth_kinds import DepthKind
+from .align import PatchScales, align_patches
 from .geometry import MergeGeometry, footprint_box, merge_geometry
 
 __all__ = ["merge_patches", "MergedDepth", "Weight", "footprint_box", "DepthAccumulator", "clean_depth",
@@ -211,7 +211,7 @@ def merge_patches(
             raise ValueError(f"confidence must be (N, h, w) = {(N, h, w)}, got {tuple(confidence.shape)}")
     if not (weight in ("gaussian", "uniform") or callable(weight)):
         raise ValueError(f"weight must be 'gaussian', 'uniform' or a callable (u, v, h, w) -> log-weight, got {weight!r}")
-    if depth_kind is not None and depth_kind not in ("z", "distance"):
+    if depth_kind is not None and depth_kind not in DEPTH_KINDS:
         raise ValueError(f"depth_kind must be 'z', 'distance' or None, got {depth_kind!r}")
     if align not in ALIGN_MODES:
         raise ValueError(f"align must be one of {', '.join(map(repr, ALIGN_MODES))}, got {align!r}")

@@ -22,8 +22,8 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from .geometry import Rotation, patch_intrinsics, rotations_toward, rotations_z
-from .patch import Method
+from ..options import Method, Rotation
+from .geometry import patch_intrinsics, rotations_toward, rotations_z
 
 __all__ = ["EPS", "PatchShape", "patch_to_image", "map_points", "footprint_points", "corner_margins", "admit_points",
            "line_admissible", "footprint_columns", "spans_at", "union_sizes", "pair_union_mask"]

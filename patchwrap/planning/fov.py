@@ -32,13 +32,12 @@ import numpy as np
 
 from ..cameras import Camera
 from ..model.constraints import InputConstraints
-from ..options import DEFAULT_FOV_PADDING, DEFAULT_UNDISTORT_FOV
-from .geometry import DEFAULT_DOWN, patch_border_points, patch_intrinsics, rotations_toward_rays, rotations_z
+from ..options import DEFAULT_DOWN, DEFAULT_FOV_PADDING, DEFAULT_UNDISTORT_FOV
+from .geometry import patch_border_points, patch_intrinsics, rotations_toward_rays, rotations_z
 from .patch import PatchCamera, PatchLayout
 
 __all__ = ["plan_fov_layout", "make_ray_patch", "admissible_directions", "fov_coverage",
-           "candidate_directions", "DEFAULT_FOV_TARGET",
-           "DEFAULT_UNDISTORT_FOV", "DEFAULT_FOV_PADDING"]
+           "candidate_directions", "DEFAULT_FOV_TARGET"]
 
 #: The greedy placement stops once this share of the valid source pixels is seen.
 DEFAULT_FOV_TARGET = 0.995

@@ -9,10 +9,12 @@ camera (``patchwrap.cameras``) has unit rays instead of K^-1 p; its patch camera
 
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Optional
 
 import numpy as np
 import torch
+
+from ..options import DEFAULT_DOWN, Rotation
 
 __all__ = [
     "Rotation",
@@ -31,12 +33,9 @@ __all__ = [
     "rotations_z",
 ]
 
-#: The "down" direction g of upright patch cameras: the source camera's +y axis unless gravity is known.
-DEFAULT_DOWN = (0.0, 1.0, 0.0)
 #: Within this angle of g (or -g) the upright x axis is undefined; the patch's planned azimuth decides it.
 _POLE_COS = float(np.cos(np.radians(1.0)))
 
-Rotation = Literal["upright", "paper"]
 
 
 def patch_intrinsics(size: tuple[int, int], focal: float) -> np.ndarray:

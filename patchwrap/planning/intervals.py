@@ -22,9 +22,9 @@ from typing import Optional
 
 import numpy as np
 
+from ..options import Method, Rotation
 from .footprints import PatchShape, corner_margins, line_admissible, map_points, patch_to_image
-from .geometry import Rotation, patch_corners
-from .patch import Method
+from .geometry import patch_corners
 
 __all__ = ["admissible", "line_intervals"]
 

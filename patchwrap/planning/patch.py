@@ -11,12 +11,13 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Optional
 
 import numpy as np
 import torch
 
 from ..cameras import Camera, Intrinsics, Pinhole
+from ..options import Method
 from .geometry import (
     DEFAULT_DOWN,
     Rotation,
@@ -30,7 +31,6 @@ from .geometry import (
 
 __all__ = ["Method", "PatchCamera", "PatchLayout", "patch_outline", "make_patch", "coverage_mask", "inside_patch"]
 
-Method = Literal["warp", "crop", "full", "undistort"]
 
 
 @dataclass(frozen=True, eq=False)

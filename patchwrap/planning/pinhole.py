@@ -22,11 +22,12 @@ import numpy as np
 
 from ..model.constraints import InputConstraints
 from ..model.model_input import plan_model_input
+from ..options import Method, Rotation
 from .coverage import coverages, enclosed_holes, patches_coverage, seen_map
 from .footprints import PatchShape, footprint_points, map_points, patch_to_image
-from .geometry import Rotation, patch_corners
+from .geometry import patch_corners
 from .intervals import line_intervals
-from .patch import Method, PatchLayout, make_patch
+from .patch import PatchLayout, make_patch
 
 __all__ = ["plan_pinhole_layout", "DEFAULT_ASPECTS", "PREFERRED_ASPECT", "COVERAGE_TOLERANCE"]
 

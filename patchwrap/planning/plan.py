@@ -16,10 +16,9 @@ import numpy as np
 from ..cameras import Camera
 from ..model.constraints import InputConstraints
 from ..model.model_input import plan_model_input
-from ..options import PlanOptions, check_size
-from .fov import DEFAULT_UNDISTORT_FOV, plan_fov_layout
-from .geometry import DEFAULT_DOWN, Rotation
-from .patch import Method, PatchLayout
+from ..options import DEFAULT_DOWN, DEFAULT_UNDISTORT_FOV, Method, PlanOptions, Rotation, check_size
+from .fov import plan_fov_layout
+from .patch import PatchLayout
 from .pinhole import plan_pinhole_layout
 
 __all__ = ["plan_layout", "plan_checked", "input_scale", "DEFAULT_MAX_PATCH_PIXELS"]

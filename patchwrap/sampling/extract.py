@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..options import DEPTH_KINDS
 from ..planning.geometry import pixel_grid, pixel_rays
 from ..planning.patch import PatchLayout
 from .geometry import SamplingGeometry, _crop_overlap, _homography_points, sampling_geometry
@@ -222,7 +223,7 @@ def extract_depth(depth, layout: PatchLayout, *, sparse: Union[bool, str] = "aut
         raise ValueError(f"sparse must be True, False or 'auto', got {sparse!r}")
     camera = layout.camera
     kind = depth_kind if depth_kind is not None else camera.default_depth_kind
-    if kind not in ("z", "distance"):
+    if kind not in DEPTH_KINDS:
         raise ValueError(f"depth_kind must be 'z' or 'distance', got {kind!r}")
     if layout.is_ray:
         rho = _distance(z_img, layout, kind)

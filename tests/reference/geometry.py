@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from patchwrap.planning.geometry import DEFAULT_DOWN, rotations_toward_rays
+from patchwrap.options import DEFAULT_DOWN
+from patchwrap.planning.geometry import rotations_toward_rays
 
 
 def depth_ratio(R_patch_from_image: np.ndarray, K_image: np.ndarray, xy_image: torch.Tensor) -> torch.Tensor:
