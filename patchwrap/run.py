@@ -26,7 +26,8 @@ from .merging.merge import DepthAccumulator, MergedDepth, clean_depth, complete_
 from .model.adapter import PatchModel
 from .model.constraints import InputConstraints
 from .model.model_input import InputTransform, plan_model_input
-from .options import Align, DepthKind, InvalidDepth, PlanOptions
+from .options import Align, DepthKind, InvalidDepth
+from .planning.options import PlanOptions
 from .planning.patch import PatchLayout
 from .planning.plan import input_scale
 from .sampling.extract import fill_values, sample_patches, source_for_sampling

@@ -25,7 +25,8 @@ from .merging.depth_kinds import default_depth_kind, point_map
 from .merging.merge import MergedDepth, Weight
 from .model.adapter import CallableAdapter, as_patch_model, model_device
 from .model.constraints import InputConstraints
-from .options import DEFAULT_DOWN, DEFAULT_UNDISTORT_FOV, DEPTH_KINDS, Align, DepthKind, Method, PlanOptions, Rotation
+from .options import DEFAULT_DOWN, DEFAULT_UNDISTORT_FOV, DEPTH_KINDS, Align, DepthKind, Method, Rotation
+from .planning.options import PlanOptions
 from .planning.patch import PatchLayout
 from .planning.plan import plan_checked
 from .run import WrapperSettings, predict_patches, warn_user

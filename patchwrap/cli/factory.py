@@ -13,7 +13,7 @@ import torch
 
 from ..model.constraints import InputConstraints
 from ..model.registry import get_adapter, import_object
-from ..options import PlanOptions
+from ..planning.options import PlanOptions
 from ..wrapper import PatchWrapper
 from .common import UNDISTORT_FOV_DEG, MissingInputError, UsageError
 

@@ -16,8 +16,9 @@ import numpy as np
 from ..cameras import Camera
 from ..model.constraints import InputConstraints
 from ..model.model_input import plan_model_input
-from ..options import DEFAULT_DOWN, DEFAULT_UNDISTORT_FOV, Method, PlanOptions, Rotation, check_size
+from ..options import DEFAULT_DOWN, DEFAULT_UNDISTORT_FOV, Method, Rotation, check_size
 from .fov import plan_fov_layout
+from .options import PlanOptions
 from .patch import PatchLayout
 from .pinhole import plan_pinhole_layout
 
