@@ -80,7 +80,7 @@ class _Source:
 
 
 def _camera_key(camera: Camera) -> tuple:
-    """A content key (``patchwrap.merging.depth_kinds.camera_cache_key``, exact): two equal cameras share one instance."""
+    """A content key (``patchwrap.cameras.camera_cache_key``, exact): two equal cameras share one instance."""
     exact, arrays = camera_cache_key(camera)
     return exact, tuple(a.tobytes() for a in arrays)
 
