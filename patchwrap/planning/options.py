@@ -113,9 +113,3 @@ class PlanOptions(BaseModel):
             problems = constraints.size_violations(self.patch_size)
             if problems:
                 raise ValueError(f"patch_size {self.patch_size} breaks the model's constraints: {'; '.join(problems)}")
-
-    def plan_options(self) -> PlanOptions:
-        """Only the planning fields (a subclass's settings without the rest)."""
-        if type(self) is PlanOptions:
-            return self
-        return PlanOptions(**{k: getattr(self, k) for k in PlanOptions.model_fields})
